@@ -1,0 +1,29 @@
+"""`gaussianad-data`: the data commands (synth, build-occ, shard, verify, inspect, show).
+
+Each sub-command lives in its own module and is a thin front end: it validates paths and options
+and calls one library function.
+"""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="GaussianAD data toolkit: synthetic world, occupancy labels, shards, pictures.")
+
+
+def _register() -> None:
+    from cli import cmd_synth
+
+    app.command("synth")(cmd_synth.synth)
+
+
+_register()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
