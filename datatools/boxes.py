@@ -70,7 +70,7 @@ class Boxes3D:
         """``(N, 8, 3)`` corners, see the module docstring for their order."""
         return box_corners(self.center, self.size, self.yaw)
 
-    def __getitem__(self, idx: "np.ndarray | slice") -> Boxes3D:
+    def __getitem__(self, idx: np.ndarray | slice) -> Boxes3D:
         return Boxes3D(self.center[idx], self.size[idx], self.yaw[idx], self.velocity[idx],
                        self.label[idx], self.instance[idx])
 

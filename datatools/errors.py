@@ -19,7 +19,7 @@ class DataError(Exception):
             ``missing_lidarseg``, ``unknown_category``, ``corrupt_shard``, ...), used in manifests.
     """
 
-    def __init__(self, message: str, path: "Optional[Path | str]" = None, sample: Optional[str] = None,
+    def __init__(self, message: str, path: Optional[Path | str] = None, sample: Optional[str] = None,
                  kind: str = "bad_input") -> None:
         self.message = message
         self.path = str(path) if path is not None else None

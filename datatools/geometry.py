@@ -30,7 +30,7 @@ def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return t
 
 
-def transform_from_pose(quaternion_wxyz: "np.ndarray | list[float]", translation: "np.ndarray | list[float]") -> np.ndarray:
+def transform_from_pose(quaternion_wxyz: np.ndarray | list[float], translation: np.ndarray | list[float]) -> np.ndarray:
     """A nuScenes ``rotation`` / ``translation`` record pair -> ``(4, 4)`` ``parent_from_child``.
 
     For an ``ego_pose`` record this is ``global_from_ego``; for ``calibrated_sensor`` it is
@@ -71,7 +71,7 @@ def transform_vectors(t: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     return np.asarray(vectors, dtype=np.float64) @ t[:3, :3].T
 
 
-def quaternion_to_matrix(q: "np.ndarray | list[float]") -> np.ndarray:
+def quaternion_to_matrix(q: np.ndarray | list[float]) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` -> ``(3, 3)`` rotation matrix (normalises first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array([
@@ -118,11 +118,11 @@ def matrix_to_yaw(r: np.ndarray) -> float:
     return float(np.arctan2(r[1, 0], r[0, 0]))
 
 
-def quaternion_to_yaw(q: "np.ndarray | list[float]") -> float:
+def quaternion_to_yaw(q: np.ndarray | list[float]) -> float:
     """Heading (about +z, from +x, counter-clockwise) of quaternion ``(w, x, y, z)``, radians."""
     return matrix_to_yaw(quaternion_to_matrix(q))
 
 
-def wrap_angle(a: "np.ndarray | float") -> "np.ndarray | float":
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles to ``[-pi, pi)``."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

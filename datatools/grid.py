@@ -44,7 +44,7 @@ class GridSpec:
             raise ValueError(f"GridSpec range {extent.tolist()} is not a whole number of voxels {self.voxel_size}")
 
     @classmethod
-    def from_range(cls, point_cloud_range: "list[float] | tuple[float, ...]", voxel_size: float) -> GridSpec:
+    def from_range(cls, point_cloud_range: list[float] | tuple[float, ...], voxel_size: float) -> GridSpec:
         """Build from the usual ``[xmin, ymin, zmin, xmax, ymax, zmax]`` list and a cubic voxel size."""
         r = [float(v) for v in point_cloud_range]
         if len(r) != 6:

@@ -41,7 +41,7 @@ _REQUIRED_TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "i
 _POINT_DIMS = 5  # x, y, z, intensity, ring (float32 each): the nuScenes .pcd.bin layout
 
 
-def load_points_file(path: "Path | str", sample: Optional[str] = None) -> np.ndarray:
+def load_points_file(path: Path | str, sample: Optional[str] = None) -> np.ndarray:
     """Read a nuScenes LiDAR ``.pcd.bin``.
 
     Args:
@@ -69,7 +69,7 @@ def load_points_file(path: "Path | str", sample: Optional[str] = None) -> np.nda
     return points
 
 
-def load_lidarseg_file(path: "Path | str", num_points: int, sample: Optional[str] = None) -> np.ndarray:
+def load_lidarseg_file(path: Path | str, num_points: int, sample: Optional[str] = None) -> np.ndarray:
     """Read a lidarseg ``.bin`` (one uint8 lidarseg index per point).
 
     Returns ``(N,)`` uint8. Raises :class:`DataError` when missing or when its length is not ``num_points``.
@@ -97,7 +97,7 @@ class NuScenesSource:
         DataError: the dataroot or version folder is missing, or a table file is missing or unreadable.
     """
 
-    def __init__(self, dataroot: "Path | str", version: str) -> None:
+    def __init__(self, dataroot: Path | str, version: str) -> None:
         self.dataroot = Path(dataroot).resolve()
         self.version = version
         if not self.dataroot.is_dir():
@@ -175,7 +175,7 @@ class NuScenesSource:
                            tuple(tokens))
 
     # -------------------------------------------------------------------------------- keyframes
-    def keyframes(self, scene: "SceneRecord | str") -> list[Keyframe]:
+    def keyframes(self, scene: SceneRecord | str) -> list[Keyframe]:
         """Every keyframe of a scene, in time order."""
         rec = scene if isinstance(scene, SceneRecord) else self.scene(scene)
         return [self.keyframe(tok, _scene=rec, _index=i) for i, tok in enumerate(rec.sample_tokens)]
@@ -220,7 +220,7 @@ class NuScenesSource:
                             transform_from_pose(pose["rotation"], pose["translation"]), int(sd["timestamp"]))
 
     # ----------------------------------------------------------------------------------- sweeps
-    def sweeps(self, scene: "SceneRecord | str") -> list[LidarSweep]:
+    def sweeps(self, scene: SceneRecord | str) -> list[LidarSweep]:
         """Every LIDAR_TOP scan of a scene from its first to its last keyframe, in time order.
 
         Keyframe scans are included (``is_key_frame``); sweeps before the first keyframe are not.
@@ -271,7 +271,7 @@ class NuScenesSource:
         return load_lidarseg_file(keyframe.lidarseg_path, num_points, keyframe.token)
 
     # ------------------------------------------------------------------------------------ boxes
-    def annotations(self, sweep_or_token: "LidarSweep | str", frame: Frame = "global") -> Annotations:
+    def annotations(self, sweep_or_token: LidarSweep | str, frame: Frame = "global") -> Annotations:
         """Boxes at a scan's timestamp (the devkit's interpolation between keyframes for a sweep).
 
         Args:

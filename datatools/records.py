@@ -179,7 +179,7 @@ class Annotations:
     def __len__(self) -> int:
         return len(self.boxes)
 
-    def __getitem__(self, idx: "np.ndarray | slice") -> Annotations:
+    def __getitem__(self, idx: np.ndarray | slice) -> Annotations:
         return Annotations(self.boxes[idx], self.category[idx], self.detection_label[idx],
                            self.num_lidar_pts[idx], self.visibility[idx], self.token[idx], self.frame)
 

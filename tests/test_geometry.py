@@ -10,11 +10,22 @@ from pyquaternion import Quaternion
 
 from datatools.boxes import Boxes3D, box_corners, from_nuscenes_size, points_in_boxes, points_in_boxes_mask
 from datatools.classes import (
-    LIDARSEG_TO_OCC, NUSCENES_LIDARSEG_NAMES, OCC_CLASSES, category_to_detection, category_to_occ, lidarseg_to_occ,
+    LIDARSEG_TO_OCC,
+    NUSCENES_LIDARSEG_NAMES,
+    OCC_CLASSES,
+    category_to_detection,
+    category_to_occ,
+    lidarseg_to_occ,
 )
 from datatools.geometry import (
-    invert_transform, make_transform, matrix_to_quaternion, quaternion_to_matrix, quaternion_to_yaw,
-    transform_points, wrap_angle, yaw_to_quaternion,
+    invert_transform,
+    make_transform,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    quaternion_to_yaw,
+    transform_points,
+    wrap_angle,
+    yaw_to_quaternion,
 )
 from datatools.grid import DEFAULT_GRID, OCC3D_GRID, GridSpec
 
