@@ -1,0 +1,8 @@
+"""Evaluation metrics of the paper, as pure functions and small accumulators over numpy arrays.
+
+- :mod:`model.metrics.planning`: planning L2 and collision rate (``prefix_mean`` and ``at_time``).
+- :mod:`model.metrics.occupancy`: semantic occupancy mIoU (classes 1-16) and geometry IoU.
+- :mod:`model.metrics.forecasting`: 4D occupancy forecasting mIoU / IoU at 1 s, 2 s, 3 s.
+- :mod:`model.metrics.detection`: 3D detection mAP / NDS through the nuScenes devkit.
+- :mod:`model.metrics.map_ap`: vector-map AP at Chamfer thresholds (MapTR's protocol).
+"""
