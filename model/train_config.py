@@ -1,0 +1,183 @@
+"""The trainer's configuration: a frozen dataclass with validated ``train.<key>=<value>`` overrides.
+
+The model and loss configuration is :mod:`model.config`'s; this one holds what the loop, the data
+pipeline and the checkpoints need. Every value has a type; an override with an unknown key or a
+value that does not parse to that type is an error that lists the valid keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Union
+
+__all__ = ["TrainConfig", "build_train_config", "train_config_from_dict", "AMP_MODES", "RESUME_DATA_MODES"]
+
+AMP_MODES: tuple[str, ...] = ("off", "bf16", "fp16")
+RESUME_DATA_MODES: tuple[str, ...] = ("exact", "reseed")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training loop, optimisation, data pipeline and checkpointing.
+
+    Attributes:
+        steps: optimizer steps of the run (a step budget, not epochs: every rank takes exactly this many).
+        batch_size: samples per rank per micro-batch.
+        accumulate: micro-batches per optimizer step (effective batch = batch_size x accumulate x ranks).
+        lr: peak learning rate of AdamW.
+        backbone_lr_mult: the image backbone's learning rate is ``lr x backbone_lr_mult``.
+        weight_decay: AdamW weight decay (not applied to norms, biases and embeddings).
+        betas, eps: AdamW moments and epsilon.
+        warmup_steps, warmup_start: linear warm-up length and its starting factor.
+        min_lr_ratio: the cosine ends at ``lr x min_lr_ratio``.
+        grad_clip: max global gradient norm (0 disables clipping; the norm is still logged).
+        amp: ``off``, ``bf16`` or ``fp16`` autocast on CUDA (ignored on CPU, which trains in fp32).
+        max_nonfinite: steps with a non-finite loss or gradient are skipped and counted; the run stops
+            with an error once more than this many were skipped.
+        log_every: optimizer steps between metric records (JSONL, TensorBoard, progress bar).
+        checkpoint_every: optimizer steps between checkpoints (the last step is always saved).
+        keep_checkpoints: most recent step checkpoints kept in ``RUN/checkpoints/``.
+        seed: seeds the model initialisation, the data order and the augmentation.
+        num_workers: DataLoader worker processes per rank (0 reads in the training process).
+        shuffle_buffer: samples in the shuffle buffer of each worker (0 keeps shard order).
+        scene_sequential: stream every scene in time order, one scene stream per batch slot, for
+            the temporal encoder (no sample shuffling; shard order is still resampled).
+        resume_data: ``exact`` replays the data stream up to the resumed step (samples are skipped
+            before decoding, so losses after resuming equal those of an uninterrupted run);
+            ``reseed`` starts a fresh random stream (no replay cost, for very long runs).
+        augment: random resize, crop and horizontal flip of the images.
+        aug_scale: range of the random resize factor relative to the scale that fits the image width.
+        aug_flip: probability of a horizontal flip per camera image.
+        pin_memory: pinned host memory for batches when training on CUDA.
+        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
+        find_unused_parameters: DDP's flag; not needed because the loop makes every parameter take
+            part in every step (see :mod:`model.distributed`).
+        tensorboard: write TensorBoard event files beside ``metrics.jsonl``.
+    """
+
+    steps: int = 1000
+    batch_size: int = 1
+    accumulate: int = 1
+    lr: float = 2e-4
+    backbone_lr_mult: float = 0.1
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    warmup_steps: int = 500
+    warmup_start: float = 1.0 / 3.0
+    min_lr_ratio: float = 1e-3
+    grad_clip: float = 35.0
+    amp: str = "bf16"
+    max_nonfinite: int = 20
+    log_every: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 3
+    seed: int = 0
+    num_workers: int = 2
+    shuffle_buffer: int = 64
+    scene_sequential: bool = False
+    resume_data: str = "exact"
+    augment: bool = True
+    aug_scale: tuple[float, float] = (1.0, 1.1)
+    aug_flip: float = 0.5
+    pin_memory: bool = True
+    device: str = "auto"
+    find_unused_parameters: bool = False
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        problems = []
+        for name in ("steps", "batch_size", "accumulate", "log_every", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                problems.append(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "max_nonfinite", "num_workers", "shuffle_buffer", "seed"):
+            if getattr(self, name) < 0:
+                problems.append(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr <= 0 or self.backbone_lr_mult < 0 or self.weight_decay < 0 or self.grad_clip < 0:
+            problems.append("train.lr must be > 0 and backbone_lr_mult, weight_decay, grad_clip >= 0")
+        if not 0 < self.warmup_start <= 1 or not 0 <= self.min_lr_ratio <= 1:
+            problems.append("train.warmup_start must lie in (0, 1] and train.min_lr_ratio in [0, 1]")
+        if self.amp not in AMP_MODES:
+            problems.append(f"train.amp must be one of {AMP_MODES}, got {self.amp!r}")
+        if self.resume_data not in RESUME_DATA_MODES:
+            problems.append(f"train.resume_data must be one of {RESUME_DATA_MODES}, got {self.resume_data!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            problems.append(f"train.device must be auto, cpu or cuda, got {self.device!r}")
+        if not 0 < self.aug_scale[0] <= self.aug_scale[1]:
+            problems.append(f"train.aug_scale must be (low, high) with 0 < low <= high, got {self.aug_scale}")
+        if not 0 <= self.aug_flip <= 1:
+            problems.append(f"train.aug_flip must lie in [0, 1], got {self.aug_flip}")
+        if problems:
+            raise ValueError("invalid train config: " + "; ".join(problems))
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict (tuples become lists); inverse of :func:`train_config_from_dict`."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+                for f in dataclasses.fields(self)}
+
+
+def _known() -> str:
+    return ", ".join(f.name for f in dataclasses.fields(TrainConfig))
+
+
+def _parse(value: Any, hint: Any, key: str) -> Any:
+    if typing.get_origin(hint) is tuple:
+        items = value.strip().strip("()[]").split(",") if isinstance(value, str) else list(value)
+        args = typing.get_args(hint)
+        if len(items) != len(args):
+            raise ValueError(f"train.{key} needs {len(args)} comma-separated values, got {value!r}")
+        return tuple(_parse(v.strip() if isinstance(v, str) else v, t, key) for v, t in zip(items, args))
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in ("true", "1", "yes", "on"):
+            return True
+        if text in ("false", "0", "no", "off"):
+            return False
+        raise ValueError(f"train.{key} needs true/false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+            raise ValueError(f"train.{key} needs an integer, got {value!r}")
+        try:
+            return int(str(value).replace("_", "")) if isinstance(value, str) else int(value)
+        except ValueError:
+            raise ValueError(f"train.{key} needs an integer, got {value!r}") from None
+    if hint is float:
+        if isinstance(value, bool):
+            raise ValueError(f"train.{key} needs a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"train.{key} needs a number, got {value!r}") from None
+    return str(value)
+
+
+def build_train_config(overrides: Union[Mapping[str, Any], None] = None,
+                       base: Union[TrainConfig, None] = None) -> TrainConfig:
+    """A :class:`TrainConfig` with overrides applied.
+
+    Args:
+        overrides: ``{"steps": "200", "lr": 1e-4, ...}``; keys may carry the ``train.`` prefix the
+            command line uses. Strings are parsed to the field's type.
+        base: the config to start from (defaults).
+    Raises:
+        ValueError: unknown key (the message lists the valid ones), unparsable or invalid value.
+    """
+    cfg = base or TrainConfig()
+    hints = typing.get_type_hints(TrainConfig)
+    changes = {}
+    for raw_key, value in (overrides or {}).items():
+        key = raw_key[len("train."):] if raw_key.startswith("train.") else raw_key
+        if key not in hints:
+            raise ValueError(f"unknown train config key {raw_key!r} (known: {_known()})")
+        changes[key] = _parse(value, hints[key], key)
+    return dataclasses.replace(cfg, **changes)
+
+
+def train_config_from_dict(data: Mapping[str, Any]) -> TrainConfig:
+    """Rebuild a config recorded by :meth:`TrainConfig.to_dict` (unknown keys raise ValueError)."""
+    return build_train_config(dict(data))
