@@ -13,9 +13,10 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 def _register() -> None:
-    from cli import cmd_synth
+    from cli import cmd_show, cmd_synth
 
     app.command("synth")(cmd_synth.synth)
+    app.command("show")(cmd_show.show)
 
 
 _register()

@@ -151,7 +151,7 @@ class BevView:
             put_text(img, "x forward [m]  ^", (4, v0 - 10), scale=0.42)
             put_text(img, "<  y left [m]", (u0 + pw // 2, v0 + ph + 36), scale=0.42, anchor="center")
         else:  # compact panels: one short reminder under the ticks
-            put_text(img, "m", (u0 + pw, v0 + ph + 17), scale=0.38, anchor="left")
+            put_text(img, "[m]", (u0 - 8, v0 + ph + 17), scale=0.38, anchor="right")
         # The scale bar sits inside the plot, bottom right, on a dark plate so it reads on any colour.
         bar = self.metres_to_pixels(scale_bar)
         if bar < pw // 2:

@@ -1,0 +1,106 @@
+"""`gaussianad-data show`: pictures of one sample (occupancy, boxes, map, trajectories, cameras, future).
+
+Three ways to name the sample:
+
+- ``--labels L --sample TOKEN`` (add ``--dataroot D --version V`` for the camera images and LiDAR);
+- ``--shards S --index i`` (or ``--sample TOKEN``): everything from a shard, images included;
+- ``--dataroot D --version V [--sample TOKEN]``: no labels needed (LiDAR points, boxes, images).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from datatools.errors import DataError
+from datatools.viz.sample import VizSample
+from datatools.viz.show import ShowOptions, render_sample
+
+
+def show(
+    out: Path = typer.Option(..., "--out", help="Folder for the PNG files (created)."),
+    labels: Optional[Path] = typer.Option(None, "--labels", help="Label store written by build-occ."),
+    sample: Optional[str] = typer.Option(None, "--sample", help="Sample token (default: the first sample)."),
+    shards: Optional[Path] = typer.Option(None, "--shards", help="A shard .tar, or a folder of shards."),
+    index: Optional[int] = typer.Option(None, "--index", help="With --shards: the i-th sample, in shard order."),
+    dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="nuScenes-format dataroot (images, LiDAR)."),
+    version: str = typer.Option("v1.0-trainval", "--version", help="Table folder inside the dataroot."),
+    camera_width: int = typer.Option(533, "--camera-width", min=64, help="Width of each camera image, pixels."),
+    max_width: int = typer.Option(0, "--max-width", min=0, help="Downscale wider pictures to this width (0: no)."),
+    palette_colors: int = typer.Option(0, "--palette-colors", min=0, max=256,
+                                       help="Quantise to N colours (small PNGs for docs); 0 = full colour."),
+    hide_3d: list[int] = typer.Option([], "--hide-3d", help="Occupancy id left out of the 3D view (repeatable)."),
+    azimuth: float = typer.Option(-150.0, "--azimuth", help="3D view: direction to the camera, degrees from +x."),
+    elevation: float = typer.Option(40.0, "--elevation", help="3D view: camera elevation, degrees."),
+) -> None:
+    """Write PNG pictures of one sample: BEV with legend, 3D voxels, cameras with projections, future, masks, flow."""
+    sources = [name for name, value in (("--labels", labels), ("--shards", shards)) if value is not None]
+    if len(sources) > 1:
+        raise typer.BadParameter("give --labels or --shards, not both")
+    if not sources and dataroot is None:
+        raise typer.BadParameter("name a sample with --labels L --sample T, --shards S --index i, "
+                                 "or --dataroot D --version V [--sample T]")
+    if index is not None and shards is None:
+        raise typer.BadParameter("--index goes with --shards")
+    for name, path in (("--labels", labels), ("--shards", shards), ("--dataroot", dataroot)):
+        if path is not None and not path.exists():
+            raise typer.BadParameter(f"{name} {path} does not exist")
+    try:
+        if shards is not None:
+            viz = _from_shards(shards, index, sample)
+        elif labels is not None:
+            viz = _from_labels(labels, sample, dataroot, version)
+        else:
+            viz = _from_dataroot(dataroot, version, sample)
+        result = render_sample(viz, out, ShowOptions(camera_width=camera_width, max_width=max_width,
+                                                     palette_colors=palette_colors, azimuth_deg=azimuth,
+                                                     elevation_deg=elevation, hide_3d=tuple(hide_3d)))
+    except DataError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    for pic in result.pictures:
+        typer.echo(f"{pic.path}  ({pic.size[0]}x{pic.size[1]})  {pic.description}")
+    for name, reason in result.skipped:
+        typer.echo(f"  (no {name}: {reason})")
+
+
+def _from_dataroot(dataroot: Path, version: str, token: Optional[str]) -> VizSample:
+    from datatools.nuscenes_source import NuScenesSource
+    from datatools.viz.inputs import from_dataroot
+
+    src = NuScenesSource(dataroot, version)
+    if token is None:
+        scenes = src.scenes()
+        if not scenes or not scenes[0].sample_tokens:
+            raise DataError("the dataroot has no samples", dataroot / version, kind="empty_dataroot")
+        token = scenes[0].sample_tokens[0]
+    return from_dataroot(src, token)
+
+
+def _from_labels(labels: Path, token: Optional[str], dataroot: Optional[Path], version: str) -> VizSample:
+    from datatools.viz.inputs import load_label_folder, with_sensors
+    from shards.label_store import open_label_store
+
+    store = open_label_store(labels)
+    if token is None:
+        if not store.scenes:
+            raise DataError("the label store's manifest lists no samples", labels / "manifest.json",
+                            kind="missing_labels")
+        token = next(iter(store.scenes))
+    scene = store.scenes.get(token)
+    if scene is None:
+        # Not in the manifest (a build still running): find the folder by its token.
+        found = sorted(p.parent.name for p in labels.glob(f"*/{token}") if p.is_dir())
+        if not found:
+            raise DataError("sample not found in the label store", labels, token, kind="unknown_sample")
+        scene = found[0]
+    viz = load_label_folder(store.sample_dir(scene, token), token, scene, store.grid)
+    if dataroot is None:
+        return viz
+    return with_sensors(viz, _from_dataroot(dataroot, version, token))
+
+
+def _from_shards(shards: Path, index: Optional[int], token: Optional[str]) -> VizSample:
+    raise DataError("reading shards is not available yet", shards, token, kind="unsupported")
