@@ -1,0 +1,108 @@
+"""Read-only view of a label store (the output of ``gaussianad-data build-occ``), as the shard writer needs it.
+
+The layout is the label store's published contract (README "Label store")::
+
+    L/manifest.json                               grid, parameters, per-sample supervision flags
+    L/<scene_name>/<sample_token>/labels.npz      occupancy group       -> shard member occ.npz
+    L/<scene_name>/<sample_token>/future.npz      future occupancy      -> future.npz
+    L/<scene_name>/<sample_token>/trajectory.npz  ego motion, command   -> ego.npz
+    L/<scene_name>/<sample_token>/agents.npz      boxes and futures     -> agents.npz
+    L/<scene_name>/<sample_token>/map.npz         vector map            -> map.npz
+
+Any file may be missing for any sample; the flags say what the build produced. ``shards`` reads
+the files, never the ``labels`` package (the dependency runs ``cli -> shards -> datatools``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from datatools.errors import DataError
+from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.supervision import SUPERVISION_FLAGS
+from shards.schema import MEMBERS
+
+__all__ = ["LabelStore", "open_label_store", "LABEL_FILES"]
+
+LABEL_FILES: tuple[tuple[str, str], ...] = tuple(
+    (m.name, m.source) for m in MEMBERS if m.kind == "npz" and m.source.endswith(".npz"))
+"""``(shard member, label-store file name)`` pairs, in member order."""
+
+
+@dataclass(frozen=True)
+class LabelStore:
+    """A label store on disk.
+
+    Attributes:
+        root: the store's folder.
+        grid: the grid its occupancy arrays use.
+        parameters: the build parameters as recorded (JSON values), copied into the shard manifest.
+        code_version: the label code's version string, as recorded ('' when absent).
+        flags: sample token -> supervision flags in SUPERVISION_FLAGS order, as the build recorded them.
+        scenes: sample token -> scene name, for samples the manifest lists.
+    """
+
+    root: Path
+    grid: GridSpec
+    parameters: Any
+    code_version: str
+    flags: dict = field(default_factory=dict)
+    scenes: dict = field(default_factory=dict)
+
+    def sample_dir(self, scene: str, token: str) -> Path:
+        return self.root / scene / token
+
+    def files(self, scene: str, token: str) -> tuple[tuple[str, Path], ...]:
+        """``(shard member, path)`` of the label files that exist for one sample, in member order."""
+        folder = self.sample_dir(scene, token)
+        return tuple((member, folder / name) for member, name in LABEL_FILES if (folder / name).is_file())
+
+    def sample_flags(self, token: str) -> Optional[tuple[bool, ...]]:
+        """The recorded flags of a sample, or None when the manifest does not list it."""
+        return self.flags.get(token)
+
+
+def open_label_store(root: Path | str) -> LabelStore:
+    """Open a label store by its ``manifest.json``.
+
+    Raises:
+        DataError: the folder or its manifest is missing or unreadable, or its grid is invalid.
+    """
+    root = Path(root).resolve()
+    path = root / "manifest.json"
+    if not root.is_dir():
+        raise DataError("label store folder does not exist", root, kind="missing_labels")
+    if not path.is_file():
+        raise DataError("label store has no manifest.json (was build-occ run?)", path, kind="missing_labels")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"label manifest is not valid JSON: {exc}", path, kind="bad_labels") from None
+    if not isinstance(doc, dict):
+        raise DataError("label manifest is not a JSON object", path, kind="bad_labels")
+    try:
+        grid = GridSpec.from_dict(doc["grid"]) if "grid" in doc else DEFAULT_GRID
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"label manifest has an invalid grid: {exc}", path, kind="bad_labels") from None
+    flags: dict[str, tuple[bool, ...]] = {}
+    scenes: dict[str, str] = {}
+    samples = doc.get("samples", {})
+    items = samples.items() if isinstance(samples, dict) else ((s.get("sample_token"), s) for s in samples)
+    for token, entry in items:
+        if not isinstance(entry, dict) or not isinstance(token, str):
+            raise DataError("label manifest has a malformed sample entry", path, str(token), kind="bad_labels")
+        recorded = entry.get("supervision", {})
+        flags[token] = tuple(bool(_flag_value(recorded.get(name, False))) for name in SUPERVISION_FLAGS)
+        if "scene" in entry:
+            scenes[token] = str(entry["scene"])
+    return LabelStore(root, grid, doc.get("parameters", {}), str(doc.get("code_version", "")), flags, scenes)
+
+
+def _flag_value(value: Any) -> bool:
+    # A flag is recorded as a bool, or as {"value": bool, "reason": str} when the build says why not.
+    if isinstance(value, dict):
+        return bool(value.get("value", False))
+    return bool(value)

@@ -1,0 +1,156 @@
+"""Deterministic ``.npz`` bytes: written from arrays, or re-packed from an existing ``.npz`` file.
+
+``np.savez`` stamps every zip entry with the current time, so the same arrays give different bytes
+a second apart. Here every entry carries a fixed date (1980-01-01), entries are in the caller's
+order, and nothing else varies. Re-packing copies the already-compressed streams of a label file
+unchanged (no inflate / deflate: that is what makes sharding about as fast as copying files) and
+only rewrites the zip headers around them. The result is an ordinary zip that ``np.load`` reads
+with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zipfile
+import zlib
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["NpzEntry", "encode_array", "npz_bytes", "arrays_to_npz", "read_npz_entries", "npz_headers"]
+
+# DOS date of 1980-01-01 00:00:00 (the zip epoch), used for every entry.
+_DOS_DATE = (0 << 9) | (1 << 5) | 1
+_DOS_TIME = 0
+_LOCAL = struct.Struct("<4sHHHHHIIIHH")
+_CENTRAL = struct.Struct("<4sBBHHHHHIIIHHHHHII")
+_END = struct.Struct("<4sHHHHIIH")
+_LIMIT = 0xFFFFFFFF
+
+
+@dataclass(frozen=True)
+class NpzEntry:
+    """One array of an ``.npz``, already encoded.
+
+    Attributes:
+        name: key (without the ``.npy`` suffix stored in the zip).
+        method: ``zipfile.ZIP_STORED`` or ``zipfile.ZIP_DEFLATED``.
+        crc32: CRC-32 of the uncompressed ``.npy`` bytes.
+        size: uncompressed size.
+        data: the stored (possibly deflated) bytes.
+        dtype, shape: from the ``.npy`` header.
+    """
+
+    name: str
+    method: int
+    crc32: int
+    size: int
+    data: bytes
+    dtype: np.dtype
+    shape: tuple[int, ...]
+
+
+def encode_array(name: str, array: np.ndarray, compress: bool = False) -> NpzEntry:
+    """Encode one array as an ``.npy`` entry (C order, never pickled).
+
+    Raises:
+        ValueError: an object array (it would need pickle).
+    """
+    # np.ascontiguousarray would turn a 0-d array into shape (1,): copy only when needed instead.
+    array = np.asarray(array)
+    if not array.flags.c_contiguous:
+        array = array.copy(order="C")
+    if array.dtype.hasobject:
+        raise ValueError(f"array {name!r} has dtype object, which would need pickle")
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, array, allow_pickle=False)
+    raw = buf.getvalue()
+    if compress:
+        c = zlib.compressobj(6, zlib.DEFLATED, -15)
+        data = c.compress(raw) + c.flush()
+        method = zipfile.ZIP_DEFLATED
+    else:
+        data, method = raw, zipfile.ZIP_STORED
+    return NpzEntry(name, method, zlib.crc32(raw), len(raw), data, array.dtype, tuple(array.shape))
+
+
+def npz_bytes(entries: Sequence[NpzEntry]) -> bytes:
+    """Assemble entries into ``.npz`` bytes, in the given order, with fixed dates."""
+    out = bytearray()
+    central = bytearray()
+    for e in entries:
+        name = (e.name + ".npy").encode("ascii")
+        if len(e.data) >= _LIMIT or e.size >= _LIMIT or len(out) >= _LIMIT:
+            raise ValueError(f"array {e.name!r} is too large for a non-zip64 archive")
+        version = 20 if e.method == zipfile.ZIP_DEFLATED else 10
+        offset = len(out)
+        out += _LOCAL.pack(b"PK\x03\x04", version, 0, e.method, _DOS_TIME, _DOS_DATE, e.crc32, len(e.data),
+                           e.size, len(name), 0)
+        out += name
+        out += e.data
+        central += _CENTRAL.pack(b"PK\x01\x02", 20, 0, version, 0, e.method, _DOS_TIME, _DOS_DATE, e.crc32,
+                                 len(e.data), e.size, len(name), 0, 0, 0, 0, 0o100644 << 16, offset)
+        central += name
+    start = len(out)
+    out += central
+    out += _END.pack(b"PK\x05\x06", 0, 0, len(entries), len(entries), len(central), start, 0)
+    return bytes(out)
+
+
+def arrays_to_npz(arrays: Sequence[tuple[str, np.ndarray]], compress: bool = False) -> bytes:
+    """``(name, array)`` pairs -> deterministic ``.npz`` bytes (see :func:`encode_array`)."""
+    return npz_bytes([encode_array(n, a, compress) for n, a in arrays])
+
+
+def read_npz_entries(data: bytes) -> list[NpzEntry]:
+    """Split ``.npz`` bytes into entries without decompressing the arrays.
+
+    Only each ``.npy`` header is inflated (a few hundred bytes) to learn dtype and shape.
+
+    Raises:
+        ValueError: not a zip, an entry that is not ``<name>.npy``, an encrypted or unknown
+            compression method, or an object (pickled) array.
+    """
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        infos = zf.infolist()
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"not a valid npz/zip file: {exc}") from None
+    entries = []
+    for info in infos:
+        if not info.filename.endswith(".npy"):
+            raise ValueError(f"entry {info.filename!r} is not an .npy array")
+        if info.flag_bits & 0x1:
+            raise ValueError(f"entry {info.filename!r} is encrypted")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise ValueError(f"entry {info.filename!r} uses unsupported compression {info.compress_type}")
+        start = info.header_offset
+        head = data[start:start + _LOCAL.size]
+        if len(head) < _LOCAL.size or head[:4] != b"PK\x03\x04":
+            raise ValueError(f"entry {info.filename!r}: bad local header")
+        name_len, extra_len = struct.unpack("<HH", head[26:30])
+        begin = start + _LOCAL.size + name_len + extra_len
+        stored = data[begin:begin + info.compress_size]
+        if len(stored) != info.compress_size:
+            raise ValueError(f"entry {info.filename!r} is truncated")
+        try:
+            with zf.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                else:
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+        except (ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+            raise ValueError(f"entry {info.filename!r} has no readable .npy header: {exc}") from None
+        if dtype.hasobject:
+            raise ValueError(f"entry {info.filename!r} is an object array (pickle)")
+        entries.append(NpzEntry(info.filename[:-4], info.compress_type, info.CRC, info.file_size, stored,
+                                dtype, tuple(shape)))
+    return entries
+
+
+def npz_headers(data: bytes) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    """Name -> (dtype, shape) of every array in ``.npz`` bytes (see :func:`read_npz_entries`)."""
+    return {e.name: (e.dtype, e.shape) for e in read_npz_entries(data)}

@@ -1,0 +1,329 @@
+"""Reading shards: small webdataset stages that turn raw tar samples into typed :class:`ShardSample`.
+
+Each stage is a plain function over an iterable, so it works on a list in a test and slots into
+any ``webdataset`` pipeline (``wds.DataPipeline(..., decode_samples, check_shards_complete, ...)``
+or ``WebDataset(...).compose(...)``)::
+
+    raw dicts (webdataset: __key__, __url__, member -> bytes)
+      -> decode_samples         typed sample; checks schema version, members, CRCs, shapes
+      -> check_shards_complete  a shard that ends early (truncated) is an error
+      -> decode_images_stage    OpenCV JPEG decode, optionally DCT-reduced (1/2, 1/4, 1/8)
+
+:func:`open_shards` chains them for tools, tests and benchmarks; a trainer builds its own pipeline
+(resampling, node / worker splitting, shuffling) around the same stages. Every error is a
+:class:`~datatools.errors.DataError` naming the shard (``__url__``) and the sample.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+import zlib
+from dataclasses import replace
+from pathlib import Path
+from typing import Iterable, Iterator, Optional, Sequence, Union
+
+import numpy as np
+
+from datatools.errors import DataError
+from datatools.grid import GridSpec
+from datatools.records import CAMERA_CHANNELS
+from datatools.supervision import SUPERVISION_FLAGS
+from shards.manifest import ShardManifest
+from shards.sample import GROUP_TYPES, SampleMeta, ShardSample, SupervisionFlags
+from shards.schema import (
+    CAMERA_MEMBERS,
+    FLAG_REQUIREMENTS,
+    MEMBERS,
+    SUPPORTED_SCHEMA_VERSIONS,
+    canonical_json,
+    check_array,
+    member_spec,
+)
+
+__all__ = ["decode_sample", "decode_samples", "check_shards_complete", "decode_images", "decode_images_stage",
+           "shard_urls", "open_shards", "REDUCE_FLAGS"]
+
+_REDUCE = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
+REDUCE_FLAGS = tuple(_REDUCE)
+"""Accepted ``reduce`` factors: libjpeg decodes straight to 1/2, 1/4, 1/8 of the size (DCT scaling)."""
+
+_KNOWN = {m.name for m in MEMBERS}
+
+
+def decode_sample(raw: dict, grid: Optional[GridSpec] = None, check_crc: bool = True) -> ShardSample:
+    """Turn one raw webdataset sample into a :class:`ShardSample`.
+
+    Args:
+        raw: ``{"__key__": token, "__url__": shard, "<member>": bytes, ...}`` as webdataset's tar
+            stages yield it (before any ``.decode()``).
+        grid: the manifest's grid, to check occupancy shapes; None accepts any grid shape.
+        check_crc: compare every member with the CRC-32 recorded in ``meta.json`` (about 0.5 ms
+            per MB); this is what catches a flipped byte inside a JPEG.
+    Returns:
+        The typed sample (images not decoded: see :func:`decode_images`).
+    Raises:
+        DataError: unknown schema version (``unknown_schema``), a missing, extra or damaged member,
+            or an array that disagrees with the schema (``corrupt_shard``); it names shard and key.
+    """
+    key = str(raw.get("__key__", "?"))
+    url = str(raw.get("__url__", ""))
+
+    def fail(message: str, kind: str = "corrupt_shard") -> DataError:
+        return DataError(message, url or None, key, kind=kind)
+
+    data = raw.get("meta.json")
+    if data is None:
+        raise fail("sample has no meta.json member")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise fail("decode_sample needs the raw bytes of each member: do not .decode() the dataset before it")
+    try:
+        meta = json.loads(bytes(data))
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise fail(f"meta.json is not valid JSON: {exc}") from None
+    version = meta.get("schema_version")
+    if version not in SUPPORTED_SCHEMA_VERSIONS:
+        raise fail(f"schema version {version!r} is not one this code reads "
+                   f"({', '.join(map(str, SUPPORTED_SCHEMA_VERSIONS))})", kind="unknown_schema")
+    if check_crc:
+        body = {k: v for k, v in meta.items() if k != "meta_crc32"}
+        if f"{zlib.crc32(canonical_json(body)):08x}" != meta.get("meta_crc32"):
+            raise fail("meta.json does not match its CRC-32 (damaged)")
+    try:
+        listed: dict = meta["members"]
+        flags = tuple(bool(meta["supervision"][f]) for f in SUPERVISION_FLAGS)
+        info = SampleMeta(str(meta["sample_token"]), str(meta["scene"]), str(meta["scene_token"]),
+                          str(meta["location"]), int(meta["sample_index"]), int(meta["scene_num_samples"]),
+                          int(meta["timestamp"]), str(meta["prev"]), str(meta["next"]), tuple(meta["cameras"]),
+                          int(meta["shard_position"]), bool(meta["shard_last"]), url, int(version))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise fail(f"meta.json lacks or mangles a key: {type(exc).__name__} {exc}") from None
+    if info.token != key:
+        raise fail(f"meta.json names sample {info.token!r}, the tar key is {key!r}")
+
+    present = {k for k in raw if not k.startswith("__") and k != "meta.json"}
+    for name in sorted(set(listed) - present):
+        raise fail(f"member {name} is missing (listed in meta.json)")
+    for name in sorted(present - set(listed)):
+        raise fail(f"member {name} is not listed in meta.json" if name in _KNOWN else
+                   f"member {name} is not part of schema {version}")
+    for name in sorted(present):
+        blob = bytes(raw[name])
+        want = listed[name]
+        if len(blob) != want.get("bytes"):
+            raise fail(f"member {name} has {len(blob)} bytes, meta.json says {want.get('bytes')}")
+        if check_crc and f"{zlib.crc32(blob):08x}" != want.get("crc32"):
+            raise fail(f"member {name} does not match its CRC-32 (damaged)")
+
+    dims: dict[str, dict[str, int]] = {}
+    groups = {}
+    for name in GROUP_TYPES:
+        if name not in present:
+            continue
+        arrays = _load_npz(bytes(raw[name]), name, fail)
+        groups[name] = _build_group(name, arrays, grid, dims.setdefault(name, {}), fail)
+    if "calib.npz" not in groups:
+        raise fail("member calib.npz is missing")
+    for spec, flag in zip(FLAG_REQUIREMENTS, flags):
+        for member, array in spec.needs:
+            if flag and (member not in groups or getattr(groups[member], array) is None):
+                raise fail(f"flag {spec.flag} is set but {member}/{array} is absent")
+    jpeg = tuple(bytes(raw[m]) if m in present else None for m in CAMERA_MEMBERS)
+    have = tuple(c for c, j in zip(CAMERA_CHANNELS, jpeg) if j is not None)
+    calib = groups["calib.npz"]
+    if have != info.cameras or tuple(c for c, p in zip(CAMERA_CHANNELS, calib.camera_present) if p) != have:
+        raise fail(f"cameras {list(have)} disagree with meta.json {list(info.cameras)} or calib.camera_present")
+    return ShardSample(info, SupervisionFlags.from_tuple(flags), calib, jpeg, groups.get("occ.npz"),
+                       groups.get("future.npz"), groups.get("ego.npz"), groups.get("agents.npz"),
+                       groups.get("map.npz"))
+
+
+def _load_npz(data: bytes, name: str, fail) -> dict[str, np.ndarray]:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise fail(f"member {name} cannot be read: {exc}") from None
+
+
+def _build_group(name: str, arrays: dict[str, np.ndarray], grid: Optional[GridSpec], dims: dict[str, int], fail):
+    spec = member_spec(name)
+    extra = sorted(set(arrays) - {a.name for a in spec.arrays})
+    if extra:
+        raise fail(f"member {name} holds arrays not in the schema: {', '.join(extra)}")
+    values = {}
+    for a in spec.arrays:
+        arr = arrays.get(a.name)
+        if arr is None:
+            if a.required:
+                raise fail(f"member {name} lacks array {a.name}")
+            values[a.name] = None
+            continue
+        error = check_array(a, arr, dims, grid)
+        if error is not None:
+            raise fail(f"member {name}: {error}")
+        values[a.name] = arr
+    return GROUP_TYPES[name](**values)
+
+
+def decode_samples(raws: Iterable[dict], grid: Optional[GridSpec] = None,
+                   check_crc: bool = True) -> Iterator[ShardSample]:
+    """Stage: :func:`decode_sample` over a stream of raw samples."""
+    for raw in raws:
+        yield decode_sample(raw, grid, check_crc)
+
+
+def check_shards_complete(samples: Iterable[ShardSample]) -> Iterator[ShardSample]:
+    """Stage: pass samples through, raising when a shard's samples stop before its last one.
+
+    Must see each shard's samples in order (place it before any sample shuffle). A shard read
+    twice in a row (resampling) is fine: position 0 after a last sample starts it again.
+
+    Raises:
+        DataError: a shard ended (or the stream moved on) without its ``shard_last`` sample, or a
+            position was skipped (``corrupt_shard``).
+    """
+    url: Optional[str] = None
+    expected = 0
+    finished = True
+    last_key = ""
+    for s in samples:
+        m = s.meta
+        if m.url != url or (finished and m.shard_position == 0):
+            if not finished:
+                raise DataError(f"shard ended after sample position {expected - 1}, before its last sample "
+                                "(truncated?)", url, last_key, kind="corrupt_shard")
+            url, expected, finished = m.url, 0, False
+        if m.shard_position != expected:
+            raise DataError(f"sample at shard position {m.shard_position}, expected {expected} (samples missing)",
+                            m.url or None, m.token, kind="corrupt_shard")
+        expected += 1
+        finished = m.shard_last
+        last_key = m.token
+        yield s
+    if not finished:
+        raise DataError(f"shard ended after sample position {expected - 1}, before its last sample (truncated?)",
+                        url, last_key, kind="corrupt_shard")
+
+
+def decode_images(sample: ShardSample, reduce: int = 1) -> ShardSample:
+    """Decode the six JPEGs with OpenCV into ``images`` ``(C, H, W, 3)`` uint8 RGB.
+
+    Args:
+        sample: a decoded sample.
+        reduce: 1 for full size, or 2 / 4 / 8 to let libjpeg decode straight to that fraction
+            (DCT scaling, ``cv2.IMREAD_REDUCED_COLOR_<n>``: about 3x faster at 2).
+    Returns:
+        The sample with ``images`` set and ``calib.intrinsics`` / ``calib.image_size`` rescaled to
+        the decoded pixels (absent cameras: zero images, intrinsics left zero).
+    Raises:
+        DataError: an undecodable JPEG, or cameras of different sizes.
+    """
+    import cv2
+
+    if reduce not in _REDUCE:
+        raise ValueError(f"reduce must be one of {REDUCE_FLAGS}, got {reduce}")
+    flag = getattr(cv2, _REDUCE[reduce])
+    decoded: list[Optional[np.ndarray]] = []
+    for channel, data in zip(CAMERA_CHANNELS, sample.jpeg):
+        if data is None:
+            decoded.append(None)
+            continue
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+        if img is None:
+            raise DataError(f"{channel} JPEG cannot be decoded", sample.meta.url or None, sample.meta.token,
+                            kind="corrupt_image")
+        decoded.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    shapes = {d.shape for d in decoded if d is not None}
+    if len(shapes) > 1:
+        raise DataError(f"cameras decode to different sizes {sorted(shapes)}", sample.meta.url or None,
+                        sample.meta.token, kind="corrupt_image")
+    calib = sample.calib
+    if not shapes:
+        return replace(sample, images=np.zeros((len(CAMERA_CHANNELS), 0, 0, 3), np.uint8))
+    h, w, _ = shapes.pop()
+    images = np.zeros((len(CAMERA_CHANNELS), h, w, 3), np.uint8)
+    intrinsics = calib.intrinsics.copy()
+    size = calib.image_size.copy()
+    for i, img in enumerate(decoded):
+        if img is None:
+            continue
+        images[i] = img
+        # Scale by the sizes actually produced (libjpeg rounds odd sizes up).
+        sx, sy = w / calib.image_size[i, 0], h / calib.image_size[i, 1]
+        intrinsics[i, 0] *= sx
+        intrinsics[i, 1] *= sy
+        size[i] = (w, h)
+    return replace(sample, images=images, calib=replace(calib, intrinsics=intrinsics, image_size=size))
+
+
+def decode_images_stage(samples: Iterable[ShardSample], reduce: int = 1) -> Iterator[ShardSample]:
+    """Stage: :func:`decode_images` over a stream."""
+    for s in samples:
+        yield decode_images(s, reduce)
+
+
+def shard_urls(source: Union[str, Path, Sequence[Union[str, Path]]], split: Optional[str] = None) -> list[str]:
+    """Shard URLs from a manifest (file or folder) or from URLs given directly.
+
+    Args:
+        source: a shard folder, a ``manifest.json``, one URL / path of a ``.tar``, or a list of them.
+        split: with a manifest, only this split's shards (default: every split).
+    Raises:
+        DataError: a manifest that is missing or malformed, or of an unknown schema version.
+    """
+    if isinstance(source, (list, tuple)):
+        return [str(s) for s in source]
+    text = str(source)
+    if text.endswith(".tar") or "://" in text or text.startswith("pipe:"):
+        return [text]
+    manifest = _manifest(source)
+    folder = Path(source) if Path(source).is_dir() else Path(source).parent
+    splits = [manifest.split(split)] if split is not None else list(manifest.splits)
+    return [str(folder / sh.name) for s in splits for sh in s.shards]
+
+
+def _manifest(source: Union[str, Path]) -> ShardManifest:
+    manifest = ShardManifest.load(source)
+    if manifest.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
+        raise DataError(f"shards have schema version {manifest.schema_version}, this code reads "
+                        f"{', '.join(map(str, SUPPORTED_SCHEMA_VERSIONS))}", source, kind="unknown_schema")
+    return manifest
+
+
+def open_shards(source: Union[str, Path, Sequence[Union[str, Path]]], split: Optional[str] = None,
+                reduce: Optional[int] = None, check_crc: bool = True):
+    """A simple in-order pipeline over shards: raw tar samples -> :class:`ShardSample`.
+
+    For tools, tests, evaluation and benchmarks (no shuffling, resampling or node splitting: the
+    trainer builds those around the same stages).
+
+    Args:
+        source: see :func:`shard_urls`; with a manifest its grid checks occupancy shapes.
+        split: with a manifest, read only this split.
+        reduce: None leaves images as JPEG bytes; 1, 2, 4 or 8 decodes them (see :func:`decode_images`).
+        check_crc: see :func:`decode_sample`.
+    Returns:
+        An iterable ``webdataset.DataPipeline`` of :class:`ShardSample`.
+    """
+    import webdataset as wds
+
+    urls = shard_urls(source, split)
+    grid = None
+    if not isinstance(source, (list, tuple)) and not str(source).endswith(".tar"):
+        grid = _manifest(source).grid
+    stages = [wds.SimpleShardList(urls), wds.tarfile_to_samples(handler=_raise_corrupt),
+              lambda it: decode_samples(it, grid, check_crc), check_shards_complete]
+    if reduce is not None:
+        stages.append(lambda it: decode_images_stage(it, reduce))
+    return wds.DataPipeline(*stages)
+
+
+def _raise_corrupt(exn: Exception) -> bool:
+    # webdataset's tar stage appends " @ <shard>" to the message; keep it, in our error type.
+    if isinstance(exn, DataError):
+        raise exn
+    raise DataError(f"shard cannot be read ({type(exn).__name__}: {exn})", kind="corrupt_shard") from exn
