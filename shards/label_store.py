@@ -2,7 +2,7 @@
 
 The layout is the label store's published contract (README "Label store")::
 
-    L/manifest.json                               grid, parameters, per-sample supervision flags
+    L/manifest.json                               grid, config, per-sample supervision flags
     L/<scene_name>/<sample_token>/labels.npz      occupancy group       -> shard member occ.npz
     L/<scene_name>/<sample_token>/future.npz      future occupancy      -> future.npz
     L/<scene_name>/<sample_token>/trajectory.npz  ego motion, command   -> ego.npz
@@ -27,6 +27,8 @@ from shards.schema import MEMBERS
 
 __all__ = ["LabelStore", "open_label_store", "LABEL_FILES"]
 
+_FORMAT = "gaussianad-labels"
+
 LABEL_FILES: tuple[tuple[str, str], ...] = tuple(
     (m.name, m.source) for m in MEMBERS if m.kind == "npz" and m.source.endswith(".npz"))
 """``(shard member, label-store file name)`` pairs, in member order."""
@@ -39,8 +41,9 @@ class LabelStore:
     Attributes:
         root: the store's folder.
         grid: the grid its occupancy arrays use.
-        parameters: the build parameters as recorded (JSON values), copied into the shard manifest.
-        code_version: the label code's version string, as recorded ('' when absent).
+        parameters: the build parameters (the manifest's ``config``, JSON values), copied into the
+            shard manifest.
+        code_version: the label code's version as recorded (JSON values; '' when absent).
         flags: sample token -> supervision flags in SUPERVISION_FLAGS order, as the build recorded them.
         scenes: sample token -> scene name, for samples the manifest lists.
     """
@@ -48,7 +51,7 @@ class LabelStore:
     root: Path
     grid: GridSpec
     parameters: Any
-    code_version: str
+    code_version: Any
     flags: dict = field(default_factory=dict)
     scenes: dict = field(default_factory=dict)
 
@@ -68,8 +71,12 @@ class LabelStore:
 def open_label_store(root: Path | str) -> LabelStore:
     """Open a label store by its ``manifest.json``.
 
+    The manifest (``format`` ``gaussianad-labels``) gives ``grid``, ``config`` (the build parameters),
+    ``code_version`` and ``samples``: a list of ``{"token", "scene", "flags": {flag: bool}, ...}``.
+
     Raises:
-        DataError: the folder or its manifest is missing or unreadable, or its grid is invalid.
+        DataError: the folder or its manifest is missing or unreadable, of another format, or its
+            grid is invalid.
     """
     root = Path(root).resolve()
     path = root / "manifest.json"
@@ -81,28 +88,21 @@ def open_label_store(root: Path | str) -> LabelStore:
         doc = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"label manifest is not valid JSON: {exc}", path, kind="bad_labels") from None
-    if not isinstance(doc, dict):
-        raise DataError("label manifest is not a JSON object", path, kind="bad_labels")
+    if not isinstance(doc, dict) or doc.get("format", _FORMAT) != _FORMAT:
+        raise DataError(f"not a label store manifest (format {doc.get('format') if isinstance(doc, dict) else None!r})",
+                        path, kind="bad_labels")
     try:
         grid = GridSpec.from_dict(doc["grid"]) if "grid" in doc else DEFAULT_GRID
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"label manifest has an invalid grid: {exc}", path, kind="bad_labels") from None
     flags: dict[str, tuple[bool, ...]] = {}
     scenes: dict[str, str] = {}
-    samples = doc.get("samples", {})
-    items = samples.items() if isinstance(samples, dict) else ((s.get("sample_token"), s) for s in samples)
-    for token, entry in items:
-        if not isinstance(entry, dict) or not isinstance(token, str):
+    for entry in doc.get("samples", []):
+        token = entry.get("token") if isinstance(entry, dict) else None
+        recorded = entry.get("flags", {}) if isinstance(entry, dict) else None
+        if not isinstance(token, str) or not isinstance(recorded, dict):
             raise DataError("label manifest has a malformed sample entry", path, str(token), kind="bad_labels")
-        recorded = entry.get("supervision", {})
-        flags[token] = tuple(bool(_flag_value(recorded.get(name, False))) for name in SUPERVISION_FLAGS)
+        flags[token] = tuple(bool(recorded.get(name, False)) for name in SUPERVISION_FLAGS)
         if "scene" in entry:
             scenes[token] = str(entry["scene"])
-    return LabelStore(root, grid, doc.get("parameters", {}), str(doc.get("code_version", "")), flags, scenes)
-
-
-def _flag_value(value: Any) -> bool:
-    # A flag is recorded as a bool, or as {"value": bool, "reason": str} when the build says why not.
-    if isinstance(value, dict):
-        return bool(value.get("value", False))
-    return bool(value)
+    return LabelStore(root, grid, doc.get("config", {}), doc.get("code_version", ""), flags, scenes)

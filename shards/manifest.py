@@ -131,10 +131,10 @@ class SourceInfo:
 
 @dataclass(frozen=True)
 class LabelInfo:
-    """The label store packed: its folder, code version and build parameters (JSON, as recorded)."""
+    """The label store packed: its folder, code version and build parameters (JSON values, as recorded)."""
 
     path: str
-    code_version: str
+    code_version: Any
     parameters: Any = None
 
 
@@ -214,7 +214,7 @@ class ShardManifest:
                 schema_version=int(doc["schema_version"]),
                 grid=GridSpec.from_dict(doc["grid"]),
                 source=SourceInfo(str(doc["source"]["dataroot"]), str(doc["source"]["version"])),
-                labels=None if lab is None else LabelInfo(str(lab["path"]), str(lab["code_version"]),
+                labels=None if lab is None else LabelInfo(str(lab["path"]), lab["code_version"],
                                                           lab.get("parameters")),
                 splits=tuple(_split_from_dict(name, s) for name, s in doc["splits"].items()),
             )

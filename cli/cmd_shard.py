@@ -1,0 +1,55 @@
+"""`gaussianad-data shard`: pack a dataroot and its label store into webdataset shards with a manifest."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from datatools.errors import DataError
+
+_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
+          "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+
+
+def parse_size(text: str) -> int:
+    """``1GB`` / ``500MB`` / ``1.5GiB`` / ``1000000`` -> bytes (decimal units, binary with ``i``)."""
+    m = re.fullmatch(r"\s*([0-9]+(?:\.[0-9]*)?)\s*([a-zA-Z]*)\s*", text)
+    if m is None or m.group(2).lower() not in _UNITS:
+        raise typer.BadParameter(f"expected a size such as 1GB, 500MB or 2GiB, got {text!r}")
+    size = int(float(m.group(1)) * _UNITS[m.group(2).lower()])
+    if size <= 0:
+        raise typer.BadParameter(f"size must be positive, got {text!r}")
+    return size
+
+
+def shard(
+    dataroot: Path = typer.Option(..., "--dataroot", exists=True, file_okay=False, help="nuScenes-format dataroot."),
+    version: str = typer.Option(..., "--version", help="Table folder, e.g. v1.0-trainval or v1.0-synth."),
+    labels: Path = typer.Option(..., "--labels", exists=True, file_okay=False,
+                                help="Label store written by build-occ (its manifest.json gives grid and flags)."),
+    out: Path = typer.Option(..., "--out", help="Shard folder S: S/<split>-NNNNNN.tar, S/manifest.json, .parquet."),
+    split: Optional[str] = typer.Option(None, "--split", help="Devkit split (train, val, mini_train, ...) or a key "
+                                        "of the dataroot's <version>/splits.json; default every scene ('all')."),
+    maxsize: str = typer.Option("1GB", "--maxsize", help="Close a shard before it would exceed this size."),
+    maxcount: int = typer.Option(100_000, "--maxcount", min=1, help="Close a shard before it would exceed this "
+                                 "many samples (a scene is never split)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes writing shards in parallel."),
+    strict: bool = typer.Option(False, "--strict", help="Stop at the first bad input instead of skipping it."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace shards of another origin in --out."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+) -> None:
+    """Write one split as deterministic webdataset shards (resumes a killed run), then its manifest."""
+    from shards.build import ShardConfig, write_shards
+    from shards.plan import ShardLimits
+
+    config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(parse_size(maxsize), maxcount), workers,
+                         strict, overwrite, progress=not quiet)
+    try:
+        summary = write_shards(config)
+    except DataError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(summary.describe())

@@ -1,0 +1,29 @@
+"""`gaussianad-data verify S`: re-read every shard; exit 1 naming the bad shard and sample."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from datatools.errors import DataError
+
+
+def verify(
+    folder: Path = typer.Argument(..., exists=True, help="Shard folder (or its manifest.json)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes checking shards in parallel."),
+    no_images: bool = typer.Option(False, "--no-images", help="Skip decoding the JPEG pixels (CRCs are still "
+                                   "checked)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Check checksums, members, shapes and counts of every shard against the manifest and schema."""
+    from shards.verify import verify_shards
+
+    try:
+        report = verify_shards(folder, workers=workers, images=not no_images, progress=not quiet)
+    except DataError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(report.describe(), err=not report.ok)
+    if not report.ok:
+        raise typer.Exit(1)
