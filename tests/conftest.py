@@ -9,6 +9,9 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REALDATA = REPO_ROOT.parent / "shared" / "realdata"
 
+SYNTH_VERSION = "v1.0-synth"
+"""Table folder of the synthetic dataroot (``NuScenes(version=SYNTH_VERSION, dataroot=synth_root)``)."""
+
 
 @pytest.fixture(scope="session")
 def realdata_dir() -> Path:
@@ -16,3 +19,27 @@ def realdata_dir() -> Path:
     if not (REALDATA / "nuscenes-keyframe").is_dir():
         pytest.skip(f"real nuScenes fixtures not found at {REALDATA}")
     return REALDATA
+
+
+@pytest.fixture(scope="session")
+def synth_config():
+    """The configuration of :func:`synth_root`: 2 scenes x 6 keyframes, 9 sweeps between keyframes,
+    400x225 cameras, seed 0; scene ``synth-0001`` turns left; both scenes have lidarseg."""
+    from datatools.synth import SynthConfig
+
+    return SynthConfig(scenes=2, samples=6, seed=0)
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory: pytest.TempPathFactory, synth_config) -> Path:
+    """A small synthetic nuScenes dataroot, generated once per test session (about 10 s).
+
+    Layout: ``<root>/v1.0-synth/`` tables, ``samples/``, ``sweeps/``, ``lidarseg/``, ``maps/`` (raster and
+    ``expansion/singapore-onenorth.json``), ``synth_splits.json`` and ``truth/`` (analytic occupancy per
+    keyframe, ``truth/world.json``). Treat it as read-only: every test of the session shares it.
+    """
+    from datatools.synth import generate
+
+    root = tmp_path_factory.mktemp("synth") / "dataroot"
+    generate(synth_config, root, progress=False)
+    return root
