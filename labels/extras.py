@@ -1,0 +1,319 @@
+"""The label groups built beside occupancy: visibility masks, flow, future occupancy, ego trajectory,
+agents and the vector map, with a supervision flag (and a reason when False) for each.
+
+The scene task (:mod:`labels.scene_task`) first builds the semantic occupancy of every keyframe of a
+scene, then opens one :class:`SceneExtras` for the scene and asks it for each built keyframe's
+:class:`KeyframeExtras` (future occupancy needs the grids of the keyframes that follow). It writes
+what comes back: ``label_arrays`` into the keyframe's ``labels.npz`` after ``semantics``, each entry
+of ``files`` as ``<name>.npz`` beside it, and ``flags`` / ``reasons`` into the sample's supervision
+flags other than :data:`OCCUPANCY_FLAGS`.
+
+A group that cannot be built for a sample is left out (no array, no file) and its flag is False with
+a reason; nothing is filled in with made-up values:
+
+==================  ========================================================================
+flag                False when (reason)
+==================  ========================================================================
+mask_lidar          the keyframe's LiDAR scan cannot be read
+mask_camera         the sample has no camera; the keyframe has no occupancy
+flow                the keyframe has no occupancy; the scene has no annotations; no object
+                    voxel has a motion estimate (no next annotation, no velocity)
+future_occupancy    last keyframe of the scene; no later keyframe has occupancy
+detection           the scene has no annotations (e.g. the test split)
+motion              no detection; last keyframe of the scene
+planning            last keyframe of the scene (no future waypoint)
+map                 no map expansion for the location; the expansion cannot be read
+==================  ========================================================================
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from datatools.classes import OCC_EMPTY
+from datatools.errors import DataError
+from datatools.geometry import transform_points
+from datatools.grid import GridSpec
+from datatools.nuscenes_source import NuScenesSource
+from datatools.records import Keyframe
+from datatools.supervision import SUPERVISION_FLAGS
+from labels.agents import AGENT_FUTURE_STEPS, agent_labels
+from labels.flow import FlowConfig, box_motion, occupancy_flow
+from labels.future import FUTURE_STEPS, future_labels
+from labels.problems import Problem
+from labels.trajectory import ego_trajectory
+from labels.vectormap import MapIndex, VectorMapConfig, vector_map
+from labels.visibility import CameraView, VisibilityConfig, camera_visibility, lidar_visibility
+
+__all__ = ["ExtrasConfig", "ExtrasTiming", "KeyframeExtras", "SceneExtras", "OCCUPANCY_FLAGS", "EXTRA_FLAGS",
+           "map_index"]
+
+OCCUPANCY_FLAGS: tuple[str, ...] = ("occupancy", "occupancy_semantics")
+"""The flags the occupancy builder itself sets; this module owns all the others."""
+
+EXTRA_FLAGS: tuple[str, ...] = tuple(f for f in SUPERVISION_FLAGS if f not in OCCUPANCY_FLAGS)
+
+
+@dataclass(frozen=True)
+class ExtrasConfig:
+    """Parameters of the extra label groups (recorded in the manifest with the occupancy config).
+
+    Attributes:
+        visibility: ray spacing and chunking of the masks.
+        flow: flow horizon and box margin.
+        vector_map: patch size and points per polyline.
+        ego_half_extent: LiDAR returns inside this cube around the sensor (sensor frame) are the
+            ego vehicle's own and cast no ray (the occupancy pipeline drops the same points).
+    """
+
+    visibility: VisibilityConfig = field(default_factory=VisibilityConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    vector_map: VectorMapConfig = field(default_factory=VectorMapConfig)
+    ego_half_extent: tuple[float, float, float] = (3.0, 3.0, 3.0)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict of every field."""
+        d = asdict(self)
+        d["ego_half_extent"] = list(self.ego_half_extent)
+        d["visibility"]["camera_bands"] = list(self.visibility.camera_bands)
+        d["future_steps"] = FUTURE_STEPS
+        d["agent_future_steps"] = AGENT_FUTURE_STEPS
+        return d
+
+
+@dataclass(frozen=True)
+class ExtrasTiming:
+    """Seconds spent per group for one keyframe."""
+
+    mask_lidar: float = 0.0
+    mask_camera: float = 0.0
+    flow: float = 0.0
+    future: float = 0.0
+    trajectory: float = 0.0
+    agents: float = 0.0
+    map: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {k: round(v, 4) for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class KeyframeExtras:
+    """What the extra label groups produced for one keyframe.
+
+    Attributes:
+        label_arrays: arrays added to ``labels.npz`` after ``semantics`` (``mask_lidar``,
+            ``mask_camera``, ``flow``; only those built), in write order.
+        files: file stem -> arrays of another ``.npz`` in the sample folder (``future``,
+            ``trajectory``, ``agents``, ``map``; only those built).
+        flags: every flag of :data:`EXTRA_FLAGS` -> present.
+        reasons: flag -> why it is False (every False flag has one).
+        problems: bad input met on the way (each names the file and the sample).
+        timing: seconds per group.
+    """
+
+    label_arrays: dict = field(default_factory=dict)
+    files: dict = field(default_factory=dict)
+    flags: dict = field(default_factory=dict)
+    reasons: dict = field(default_factory=dict)
+    problems: tuple = ()
+    timing: ExtrasTiming = field(default_factory=ExtrasTiming)
+
+
+_MAP_INDEXES: dict = {}
+
+
+def map_index(src: NuScenesSource, location: str) -> MapIndex:
+    """The :class:`MapIndex` of a location (built once per process and dataset).
+
+    Raises:
+        DataError: no map expansion for the location, or it cannot be read.
+    """
+    key = (str(src.dataroot), location)
+    if key not in _MAP_INDEXES:
+        api = src.map_api(location)
+        try:
+            _MAP_INDEXES[key] = MapIndex(api)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"map expansion is malformed: {exc!r}", src.map_expansion_path(location),
+                            kind="bad_map") from None
+    return _MAP_INDEXES[key]
+
+
+class SceneExtras:
+    """The extra label groups of one scene's keyframes.
+
+    Args:
+        src: the dataset.
+        keyframes: every keyframe of the scene, in time order (also those not built: their poses
+            and boxes give the earlier keyframes' futures).
+        semantics: per keyframe, its occupancy grid (uint8, its own ego frame), or None where it
+            was not built.
+        grid: the label grid.
+        config: parameters.
+    """
+
+    def __init__(self, src: NuScenesSource, keyframes: Sequence[Keyframe],
+                 semantics: Sequence[Optional[np.ndarray]], grid: GridSpec,
+                 config: ExtrasConfig = ExtrasConfig()) -> None:
+        if len(semantics) != len(keyframes):
+            raise ValueError(f"{len(semantics)} occupancy grids for {len(keyframes)} keyframes")
+        self.src = src
+        self.keyframes = list(keyframes)
+        self.semantics = list(semantics)
+        self.grid = grid
+        self.config = config
+        self.problems: list[Problem] = []
+        self.annotations = [src.annotations(kf.lidar, "global") for kf in self.keyframes]
+        self.annotated = any(len(a) for a in self.annotations)
+        scene_name = self.keyframes[0].scene_name if self.keyframes else ""
+        scans = src.sweeps(scene_name) if self.keyframes else []
+        self._scan_times = np.array([s.timestamp for s in scans], np.int64)
+        self._scan_poses = np.array([s.global_from_ego for s in scans]).reshape(-1, 4, 4)
+        self._can_bus = src.can_bus_dir()
+        self.map: Optional[MapIndex] = None
+        self.map_reason = ""
+        location = self.keyframes[0].location if self.keyframes else ""
+        if not src.has_map_expansion(location):
+            self.map_reason = f"no map expansion for location {location!r}"
+        else:
+            try:
+                self.map = map_index(src, location)
+            except DataError as err:
+                self.map_reason = f"map expansion unreadable: {err.message}"
+                self.problems.append(Problem.from_error(err, "degraded", scene_name))
+
+    def keyframe(self, index: int) -> KeyframeExtras:
+        """Every extra group of keyframe ``index`` (see the module docstring for the flags)."""
+        kf = self.keyframes[index]
+        sem = self.semantics[index]
+        flags: dict = {}
+        reasons: dict = {}
+        label_arrays: dict = {}
+        files: dict = {}
+        problems: list[Problem] = []
+        times: dict = {}
+        last = index == len(self.keyframes) - 1
+
+        def put(flag: str, ok: bool, reason: str = "") -> None:
+            flags[flag] = bool(ok)
+            if not ok:
+                reasons[flag] = reason
+
+        t = time.perf_counter()
+        try:
+            label_arrays["mask_lidar"] = self._mask_lidar(kf)
+            put("mask_lidar", True)
+        except DataError as err:
+            put("mask_lidar", False, f"LiDAR scan unreadable: {err.message}")
+            problems.append(Problem.from_error(err, "degraded", kf.token))
+        times["mask_lidar"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        if sem is None:
+            put("mask_camera", False, "no occupancy for this keyframe")
+        elif not kf.cameras:
+            put("mask_camera", False, "the sample has no camera")
+        else:
+            views = [CameraView(c.intrinsic, kf.ego_from_global @ c.global_from_cam, c.width, c.height)
+                     for c in kf.cameras.values()]
+            label_arrays["mask_camera"] = camera_visibility(sem != OCC_EMPTY, views, self.grid, self.config.visibility)
+            put("mask_camera", True)
+        times["mask_camera"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        if sem is None:
+            put("flow", False, "no occupancy for this keyframe")
+        elif not self.annotated:
+            put("flow", False, "the scene has no annotations: object motion is unknown")
+        else:
+            flow, why = self._flow(index, sem)
+            if flow is not None:
+                label_arrays["flow"] = flow
+            put("flow", flow is not None, why)
+        times["flow"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        fut = future_labels(self.keyframes, index, self.semantics, self.grid, FUTURE_STEPS)
+        if fut.valid.any():
+            files["future"] = fut.arrays()
+            put("future_occupancy", True)
+        else:
+            put("future_occupancy", False, "last keyframe of the scene" if last else
+                f"no later keyframe has occupancy ({'; '.join(sorted(set(r for r in fut.reasons if r)))})")
+        times["future"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        traj = ego_trajectory(self.keyframes, index, self._scan_times, self._scan_poses, self._can_bus)
+        files["trajectory"] = traj.arrays()
+        put("planning", bool(traj.future_valid.any()), "last keyframe of the scene: no future waypoint")
+        times["trajectory"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        if not self.annotated:
+            put("detection", False, "the scene has no annotations (unannotated split)")
+            put("motion", False, "the scene has no annotations (unannotated split)")
+        else:
+            files["agents"] = agent_labels(self.annotations, index, kf.ego_from_global).arrays()
+            put("detection", True)
+            put("motion", not last, "last keyframe of the scene: no future")
+        times["agents"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        if self.map is None:
+            put("map", False, self.map_reason)
+        else:
+            files["map"] = vector_map(self.map, kf.global_from_ego, self.config.vector_map).arrays()
+            put("map", True)
+        times["map"] = time.perf_counter() - t
+
+        missing = [f for f in EXTRA_FLAGS if f not in flags]
+        if missing:  # every flag must be decided, with a reason when False
+            raise RuntimeError(f"extra supervision flags not set for sample {kf.token}: {missing}")
+        return KeyframeExtras(label_arrays, files, flags, reasons, tuple(problems), ExtrasTiming(**times))
+
+    def _mask_lidar(self, kf: Keyframe) -> np.ndarray:
+        pts = self.src.load_points(kf.lidar, "lidar")[:, :3]
+        own = np.all(np.abs(pts) <= np.asarray(self.config.ego_half_extent), axis=1)
+        pts_ego = transform_points(kf.ego_from_lidar, pts[~own])
+        return lidar_visibility(pts_ego, kf.ego_from_lidar[:3, 3], self.grid, self.config.visibility)
+
+    def _flow(self, index: int, sem: np.ndarray) -> tuple[Optional[np.ndarray], str]:
+        kf = self.keyframes[index]
+        now = self.annotations[index].transformed(kf.ego_from_global, "ego").boxes
+        nxt, dt = None, None
+        if index + 1 < len(self.keyframes):
+            nxt = self.annotations[index + 1].transformed(kf.ego_from_global, "custom").boxes
+            dt = (self.keyframes[index + 1].lidar.timestamp - kf.lidar.timestamp) / 1e6
+        motion = box_motion(now, nxt, dt, self.config.flow.horizon)
+        flow, owner = occupancy_flow(sem, self.grid, now, motion, self.config.flow)
+        used = np.unique(owner[owner >= 0])
+        if len(used) and not motion.known[used].any():
+            return None, (f"no object voxel has a motion estimate ({len(used)} boxes with voxels, none with a "
+                          "next annotation or a velocity)")
+        return flow, ""
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-keyframe entry point the scene task called before it held every grid of the scene; kept so
+# that it keeps working until it moves to SceneExtras. It builds nothing: every flag False.
+@dataclass(frozen=True)
+class KeyframeContext:
+    """One keyframe as the scene task's per-keyframe loop sees it (see :func:`build_extras`)."""
+
+    source: object
+    aggregate: object
+    surface: object
+    semantics: np.ndarray
+    config: object
+
+
+def build_extras(context: KeyframeContext) -> KeyframeExtras:
+    """Every extra flag False ("not built"): the groups need the whole scene, see :class:`SceneExtras`."""
+    del context
+    return KeyframeExtras(flags={f: False for f in EXTRA_FLAGS},
+                          reasons={f: "not built by this version of build-occ" for f in EXTRA_FLAGS})

@@ -1,0 +1,120 @@
+"""Future-scene labels: the keyframes T+1 ... T+F, their poses relative to T, and their occupancy
+resampled into T's ego frame.
+
+- ``future_ego_from_ego[k-1]`` is ``ego_t_from_ego_{t+k}`` (maps points of the future keyframe's ego
+  frame into the current one), from the two keyframes' LiDAR-timestamp ego poses.
+- ``future_semantics[k-1]`` is the occupancy of keyframe ``t+k`` seen from the current ego frame:
+  for every voxel centre of the current grid, the class of the future grid's voxel holding that
+  point (nearest neighbour; the two grids are rotated and shifted against each other, so a voxel
+  can be off by up to half a voxel diagonal). Points that fall outside the future grid are 0
+  (ignore): the future label says nothing there.
+- A step past the end of the scene, or whose keyframe has no occupancy, is invalid: token ``""``,
+  validity 0, an identity pose (so batched transforms stay finite) and an all-0 (ignore) grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from datatools.classes import OCC_NOISE
+from datatools.geometry import invert_transform
+from datatools.grid import GridSpec
+from datatools.records import Keyframe
+
+__all__ = ["FutureLabels", "resample_semantics", "future_labels", "FUTURE_STEPS"]
+
+FUTURE_STEPS = 6
+"""T+1 ... T+6: 3 s at 2 Hz."""
+
+
+@dataclass(frozen=True)
+class FutureLabels:
+    """Future-scene labels of one keyframe.
+
+    Attributes:
+        tokens: ``(F,)`` ``<U32`` sample tokens, ``""`` where invalid.
+        valid: ``(F,)`` uint8, 1 where the step has a keyframe with occupancy.
+        ego_from_future: ``(F, 4, 4)`` float64 ``ego_t_from_ego_{t+k}``, identity where invalid.
+        semantics: ``(F, X, Y, Z)`` uint8 future occupancy in the current ego frame, 0 where unknown.
+        reasons: ``(F,)`` why each invalid step is invalid (``""`` for valid ones).
+    """
+
+    tokens: np.ndarray
+    valid: np.ndarray
+    ego_from_future: np.ndarray
+    semantics: np.ndarray
+    reasons: tuple[str, ...]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The ``future.npz`` arrays, named as in the label store."""
+        return {"future_tokens": self.tokens, "future_valid": self.valid,
+                "future_ego_from_ego": self.ego_from_future, "future_semantics": self.semantics}
+
+
+def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """Resample an occupancy grid into another frame by nearest neighbour on voxel centres.
+
+    Args:
+        semantics: ``grid.shape`` uint8, in the *source* frame.
+        source_from_target: ``(4, 4)`` maps target-frame points into the source frame.
+        grid: the grid of both frames.
+    Returns:
+        ``grid.shape`` uint8 in the *target* frame; 0 (ignore) where the target voxel centre falls
+        outside the source grid.
+    """
+    shape = grid.shape
+    lo, vs = np.asarray(grid.range_min), np.asarray(grid.voxel_size)
+    axes = [(lo[a] + (np.arange(shape[a]) + 0.5) * vs[a]) for a in range(3)]
+    r, t = source_from_target[:3, :3], source_from_target[:3, 3]
+    flat = np.zeros(shape, np.int64)
+    ok = np.ones(shape, bool)
+    stride = (shape[1] * shape[2], shape[2], 1)
+    for a in range(3):
+        # The affine map is separable over the grid's axes: sum three broadcast 1D terms instead of
+        # transforming every voxel centre (a third of the memory traffic).
+        coord = ((r[a, 0] * axes[0])[:, None, None] + (r[a, 1] * axes[1])[None, :, None]
+                 + (r[a, 2] * axes[2])[None, None, :] + (t[a] - lo[a]))
+        idx = np.floor(coord / vs[a]).astype(np.int64)
+        ok &= (idx >= 0) & (idx < shape[a])
+        flat += idx * stride[a]
+    out = np.full(shape, OCC_NOISE, np.uint8)
+    out[ok] = np.asarray(semantics).reshape(-1)[flat[ok]]
+    return out
+
+
+def future_labels(keyframes: Sequence[Keyframe], index: int, semantics: Sequence[Optional[np.ndarray]],
+                  grid: GridSpec, steps: int = FUTURE_STEPS) -> FutureLabels:
+    """Future-scene labels of ``keyframes[index]``.
+
+    Args:
+        keyframes: the scene's keyframes, in time order.
+        index: the current keyframe.
+        semantics: per keyframe, its occupancy grid (its own ego frame), or None when it was not built.
+        grid: the label grid.
+        steps: F.
+    """
+    kf = keyframes[index]
+    tokens = np.full(steps, "", dtype="<U32")
+    valid = np.zeros(steps, np.uint8)
+    poses = np.tile(np.eye(4), (steps, 1, 1))
+    sem = np.zeros((steps, *grid.shape), np.uint8)
+    reasons = []
+    for k in range(1, steps + 1):
+        j = index + k
+        if j >= len(keyframes):
+            reasons.append("past the end of the scene")
+            continue
+        if semantics[j] is None:
+            reasons.append(f"keyframe {keyframes[j].token} has no occupancy")
+            continue
+        fut = keyframes[j]
+        ego_from_fut = kf.ego_from_global @ fut.global_from_ego
+        tokens[k - 1] = fut.token
+        valid[k - 1] = 1
+        poses[k - 1] = ego_from_fut
+        sem[k - 1] = resample_semantics(semantics[j], invert_transform(ego_from_fut), grid)
+        reasons.append("")
+    return FutureLabels(tokens, valid, poses, sem, tuple(reasons))
