@@ -16,7 +16,7 @@ from datatools.boxes import Boxes3D
 from datatools.classes import MAP_CLASSES, OCC_EMPTY
 from datatools.grid import GridSpec
 from datatools.viz.bev_view import BevView
-from datatools.viz.legend import legend_panel, put_text, titled, vstack
+from datatools.viz.legend import colorbar_panel, legend_panel, put_text, titled, vstack
 from datatools.viz.palette import (
     BACKGROUND,
     COMMAND_NAMES,
@@ -34,7 +34,7 @@ from datatools.viz.sample import EgoMotion, MapLayer, VizSample
 
 __all__ = [
     "EGO_LENGTH", "EGO_WIDTH", "top_view", "grid_plot", "occupancy_plot", "draw_boxes", "draw_map",
-    "draw_ego", "draw_points", "value_counts", "render_bev", "render_points_bev",
+    "draw_ego", "draw_points", "POINT_Z_RANGE", "height_colors", "value_counts", "render_bev", "render_points_bev",
 ]
 
 EGO_LENGTH = 4.084
@@ -204,7 +204,16 @@ def draw_ego(img: np.ndarray, view: BevView, ego: Optional[EgoMotion], origin: O
     put_text(img, text, (u0 + 8, v0 + 20), FUTURE_COLOR, scale=0.5)
 
 
-def draw_points(img: np.ndarray, view: BevView, points: np.ndarray, z_range: tuple[float, float] = (-1.5, 3.5),
+POINT_Z_RANGE = (-1.5, 3.5)
+"""Heights (ego frame, metres; the origin is on the ground) spanned by the points' colour map."""
+
+
+def height_colors() -> np.ndarray:
+    """``(256, 3)`` uint8 RGB: the turbo colour map the points are drawn with, low to high."""
+    return cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()
+
+
+def draw_points(img: np.ndarray, view: BevView, points: np.ndarray, z_range: tuple[float, float] = POINT_Z_RANGE,
                 dot: int = 2) -> None:
     """LiDAR points as ``dot`` x ``dot`` pixel squares coloured by height (turbo colour map over
     ``z_range`` metres; the ego frame's origin is on the ground), in place.
@@ -218,8 +227,7 @@ def draw_points(img: np.ndarray, view: BevView, points: np.ndarray, z_range: tup
     ok = (uv[:, 0] >= u0) & (uv[:, 0] < u0 + pw) & (uv[:, 1] >= v0) & (uv[:, 1] < v0 + ph)
     z = np.clip((points[ok, 2] - z_range[0]) / (z_range[1] - z_range[0]), 0, 1)
     order = np.argsort(z)  # higher points drawn last, so walls and objects read over the ground
-    levels = (z[order] * 255).astype(np.uint8)
-    colors = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_TURBO)[:, 0, ::-1]
+    colors = height_colors()[(z[order] * 255).astype(np.uint8)]
     sel = uv[ok][order]
     for du in range(dot):
         for dv in range(dot):
@@ -262,7 +270,8 @@ def render_bev(sample: VizSample, view: Optional[BevView] = None, legend: bool =
     img = view.canvas()
     if sample.semantics is not None:
         view.paste_plot(img, occupancy_plot(view, sample.grid, sample.semantics, shade_height))
-    if sample.points is not None and (points or sample.semantics is None):
+    drew_points = sample.points is not None and (points or sample.semantics is None)
+    if drew_points:
         draw_points(img, view, sample.points)
     if sample.map is not None:
         draw_map(img, view, sample.map)
@@ -293,6 +302,8 @@ def render_bev(sample: VizSample, view: Optional[BevView] = None, legend: bool =
     lines = _line_legend(sample)
     if lines:
         parts.append(legend_panel(lines, title="lines", marker="line"))
+    if drew_points:
+        parts.append(colorbar_panel(height_colors(), POINT_Z_RANGE, "point height z"))
     if not parts:
         return img
     return np.concatenate([img, _fit_height(vstack(parts), img.shape[0])], axis=1)
@@ -308,7 +319,9 @@ def render_points_bev(points: np.ndarray, boxes: Optional[Boxes3D] = None, view:
         draw_boxes(img, view, boxes, fill_alpha=0.35)
     draw_ego(img, view, None)
     view.draw_axes(img)
-    return titled(img, title) if title else img
+    img = titled(img, title) if title else img
+    return np.concatenate([img, _fit_height(colorbar_panel(height_colors(), POINT_Z_RANGE, "point height z"),
+                                            img.shape[0])], axis=1)
 
 
 def _fit_height(panel: np.ndarray, height: int) -> np.ndarray:

@@ -136,6 +136,7 @@ def draw_boxes_on_image(img: np.ndarray, camera: CameraView, boxes: Boxes3D,
     cam = corners @ camera.cam_from_ego[:3, :3].T + camera.cam_from_ego[:3, 3]   # (N, 8, 3)
     h, w = img.shape[:2]
     shown = 0
+    dots: list = []
     for b in range(len(boxes)):
         uv, depth = project_points(corners[b], camera)
         inside = (depth >= NEAR) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
@@ -154,9 +155,10 @@ def draw_boxes_on_image(img: np.ndarray, camera: CameraView, boxes: Boxes3D,
             p, q = (np.round(ends * 16).astype(np.int64)).tolist()
             cv2.line(img, tuple(p), tuple(q), color, thickness if (i, j) not in ((0, 5), (1, 4)) else 1,
                      cv2.LINE_AA, shift=4)
-        for k in np.flatnonzero(inside):
-            cv2.circle(img, (int(round(uv[k, 0] * 16)), int(round(uv[k, 1] * 16))), 2 * 16, EGO_COLOR, -1,
-                       cv2.LINE_AA, shift=4)
+        dots.extend(uv[inside].tolist())
+    # Corner dots last, so no other box's edge covers them: they mark exactly where the corners project.
+    for u, v in dots:
+        cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), 2 * 16, EGO_COLOR, -1, cv2.LINE_AA, shift=4)
     return shown
 
 

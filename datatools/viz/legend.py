@@ -9,9 +9,11 @@ import numpy as np
 
 from datatools.viz.palette import BACKGROUND, FOREGROUND
 
-__all__ = ["FONT", "put_text", "text_size", "legend_panel", "titled", "hstack", "vstack", "grid"]
+__all__ = ["FONT", "TITLE_HEIGHT", "put_text", "text_size", "legend_panel", "colorbar_panel", "titled", "hstack", "vstack", "grid"]
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
+TITLE_HEIGHT = 26
+"""Height in pixels of the strip :func:`titled` adds above a picture."""
 _ROW = 18  # legend row height, pixels
 
 
@@ -73,9 +75,29 @@ def legend_panel(rows: Sequence[tuple[str, Sequence[int]]], height: int | None =
     return panel
 
 
+def colorbar_panel(colors: np.ndarray, value_range: tuple[float, float], title: str, unit: str = "m",
+                   height: int = 200, width: int = 150) -> np.ndarray:
+    """A vertical colour bar (top = high values) with its end values and ``title``.
+
+    Args:
+        colors: ``(256, 3)`` uint8 RGB, colour of values from ``value_range[0]`` to ``value_range[1]``.
+    Returns:
+        ``(height, width, 3)`` uint8 RGB.
+    """
+    panel = np.empty((height, width, 3), np.uint8)
+    panel[:] = BACKGROUND
+    put_text(panel, title, (8, 20), scale=0.5)
+    top, bottom = 34, height - 12
+    ramp = np.asarray(colors, np.uint8)[np.linspace(255, 0, bottom - top).astype(int)]
+    panel[top:bottom, 10:28] = ramp[:, None, :]
+    put_text(panel, f"{value_range[1]:g} {unit}", (34, top + 10), scale=0.42)
+    put_text(panel, f"{value_range[0]:g} {unit}", (34, bottom), scale=0.42)
+    return panel
+
+
 def titled(img: np.ndarray, title: str, scale: float = 0.55) -> np.ndarray:
     """``img`` with a strip of title text above it (same width)."""
-    strip = np.empty((26, img.shape[1], 3), np.uint8)
+    strip = np.empty((TITLE_HEIGHT, img.shape[1], 3), np.uint8)
     strip[:] = BACKGROUND
     put_text(strip, title, (6, 19), scale=scale)
     return np.concatenate([strip, img], axis=0)

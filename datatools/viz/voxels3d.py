@@ -16,6 +16,7 @@ and a GUI. This needs only numpy and OpenCV.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import cv2
@@ -26,7 +27,7 @@ from datatools.grid import GridSpec
 from datatools.viz.legend import put_text, titled
 from datatools.viz.palette import BACKGROUND, EGO_COLOR, occupancy_lut
 
-__all__ = ["OrthoCamera", "visible_faces", "render_voxels_3d"]
+__all__ = ["OrthoCamera", "ScreenFit", "fit_grid", "visible_faces", "face_shade", "render_voxels_3d"]
 
 # Unit-cube face corners (in voxel units from the voxel's min corner) for the 6 axis directions,
 # each listed counter-clockwise when seen from outside.
@@ -65,6 +66,39 @@ class OrthoCamera:
         p = np.asarray(points, np.float64)
         screen = np.stack([p @ self.right, -(p @ self.up)], axis=-1)
         return screen, p @ self.forward
+
+
+@dataclass(frozen=True)
+class ScreenFit:
+    """Screen metres -> output pixels: ``pixel = screen * scale + offset`` (output resolution)."""
+
+    camera: OrthoCamera
+    scale: float
+    offset: np.ndarray
+
+    def to_pixel(self, points: np.ndarray) -> np.ndarray:
+        """Ego-frame points ``(N, 3)`` metres -> ``(N, 2)`` float pixel ``(u, v)`` of the output picture
+        (before any title strip)."""
+        xy, _ = self.camera.project(np.asarray(points, np.float64).reshape(-1, 3))
+        return xy * self.scale + self.offset
+
+
+def fit_grid(grid: GridSpec, camera: OrthoCamera, width: int, height: int, fill: float = 0.94) -> ScreenFit:
+    """The framing that fits the whole grid's box (not just what is occupied, so the same grid always
+    gets the same framing) into ``width`` x ``height`` pixels, centred."""
+    lo, hi = np.asarray(grid.range_min), np.asarray(grid.range_max)
+    box = lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * (hi - lo)
+    box_xy, _ = camera.project(box)
+    span = box_xy.max(axis=0) - box_xy.min(axis=0)
+    scale = fill * min(width / span[0], height / span[1])
+    offset = np.array([width, height]) / 2 - scale * (box_xy.max(axis=0) + box_xy.min(axis=0)) / 2
+    return ScreenFit(camera, float(scale), offset)
+
+
+def face_shade(direction: np.ndarray, light: tuple[float, float, float], ambient: float) -> float:
+    """Lambert factor of a face with outward normal ``direction``: ``ambient + (1 - ambient) max(0, n.l)``."""
+    ldir = np.asarray(light, np.float64) / np.linalg.norm(light)
+    return float(ambient + (1 - ambient) * max(0.0, float(np.asarray(direction, np.float64) @ ldir)))
 
 
 def visible_faces(occupied: np.ndarray, camera: OrthoCamera) -> list[tuple[int, np.ndarray]]:
@@ -115,22 +149,17 @@ def render_voxels_3d(semantics: np.ndarray, grid: GridSpec, width: int = 1100, h
         occupied &= semantics != v
     vs = np.asarray(grid.voxel_size)
     lo = np.asarray(grid.range_min)
-    # Fit the whole grid (not just what is occupied) so the same grid always gives the same framing.
-    box = lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * (np.asarray(grid.range_max) - lo)
-    box_xy, _ = camera.project(box)
-    span = box_xy.max(axis=0) - box_xy.min(axis=0)
-    scale = 0.94 * min(width * ss / span[0], height * ss / span[1])
-    offset = np.array([width * ss, height * ss]) / 2 - scale * (box_xy.max(axis=0) + box_xy.min(axis=0)) / 2
+    fit = fit_grid(grid, camera, width * ss, height * ss)
+    scale, offset = fit.scale, fit.offset
 
     faces = visible_faces(occupied, camera)
     lut = occupancy_lut().astype(np.float64)
-    ldir = np.asarray(light, np.float64) / np.linalg.norm(light)
     polys, depths, colors = [], [], []
     for d, idx in faces:
         corners = lo + (idx[:, None, :] + _FACE_CORNERS[d][None]) * vs   # (K, 4, 3) metres
         xy, _ = camera.project(corners)
         _, depth = camera.project(lo + (idx + 0.5) * vs)
-        shade = ambient + (1 - ambient) * max(0.0, float(_FACE_DIRS[d] @ ldir))
+        shade = face_shade(_FACE_DIRS[d], light, ambient)
         polys.append(np.round((xy * scale + offset) * 16).astype(np.int32))
         depths.append(depth)
         colors.append(np.clip(lut[semantics[idx[:, 0], idx[:, 1], idx[:, 2]]] * shade, 0, 255))

@@ -1,0 +1,135 @@
+"""`gaussianad-data show` end to end: the real keyframe from its dataroot alone, a label store of the
+same keyframe with the dataroot for images, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from cli.cmd_show import show
+from datatools.boxes import points_in_boxes
+from datatools.classes import OCC_EMPTY
+from datatools.grid import DEFAULT_GRID
+from datatools.nuscenes_source import NuScenesSource
+
+_TOKEN = "e93e98b63d3b40209056d129dc53ceee"   # the real keyframe's sample
+_SCENE = "scene-0001"
+
+
+def _run(args: list[str]):
+    app = typer.Typer()
+    app.command()(show)
+    return CliRunner().invoke(app, args)
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    img = cv2.imread(str(path))
+    assert img is not None, path
+    return img.shape[1], img.shape[0]
+
+
+@pytest.fixture(scope="module")
+def keyframe_root(realdata_dir: Path) -> Path:
+    return realdata_dir / "nuscenes-keyframe"
+
+
+def test_real_keyframe_from_the_dataroot_alone(keyframe_root, tmp_path):
+    r = _run(["--dataroot", str(keyframe_root), "--version", "v1.0-mini", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert str(tmp_path / "bev.png") in r.output and str(tmp_path / "cameras_boxes.png") in r.output
+    assert "no occupancy_3d.png: no occupancy" in r.output
+    assert _png_size(tmp_path / "cameras_boxes.png") == (3 * 533 + 2 * 4, 26 + 2 * 300 + 4)
+    assert _png_size(tmp_path / "bev.png")[1] == 26 + 874
+
+
+def _write_label_store(root: Path, src: NuScenesSource) -> None:
+    """A label store of the real keyframe in the published layout: its boxes voxelised on a flat road."""
+    kf = src.keyframe(_TOKEN)
+    ann = src.annotations(kf.lidar, "ego")
+    sem = np.full(DEFAULT_GRID.shape, OCC_EMPTY, np.uint8)
+    sem[:, :, 9] = 11                                    # ground: z in [-0.5, 0) m
+    centres = DEFAULT_GRID.voxel_centers().reshape(-1, 3)
+    inside = points_in_boxes(centres, ann.boxes.center, ann.boxes.size, ann.boxes.yaw)
+    flat = sem.reshape(-1)
+    flat[inside >= 0] = ann.boxes.label[inside[inside >= 0]]
+    flow = np.zeros((*DEFAULT_GRID.shape, 3), np.float16)
+    flow.reshape(-1, 3)[inside >= 0, 0] = 1.0
+    folder = root / _SCENE / _TOKEN
+    folder.mkdir(parents=True)
+    mask = np.zeros(DEFAULT_GRID.shape, np.uint8)
+    mask[60:140, 60:140] = 1
+    np.savez_compressed(folder / "labels.npz", semantics=sem, mask_lidar=mask, mask_camera=mask, flow=flow)
+    np.savez_compressed(folder / "future.npz", future_tokens=np.array(["", ""]), future_valid=np.array([1, 0], np.uint8),
+                        future_ego_from_ego=np.stack([np.eye(4)] * 2), future_semantics=np.stack([sem, sem]))
+    fut = np.array([[2.0 * k, 0.3 * k, 0.0] for k in range(1, 7)], np.float32)
+    np.savez_compressed(folder / "trajectory.npz", ego_future=fut, ego_future_valid=np.ones(6, np.uint8),
+                        ego_history=-fut[:4][::-1], ego_history_valid=np.ones(4, np.uint8),
+                        ego_velocity=np.zeros(3, np.float32), ego_acceleration=np.zeros(3, np.float32),
+                        command=np.array(2, np.int64))
+    b = ann.boxes
+    n = len(b)
+    np.savez_compressed(folder / "agents.npz",
+                        boxes=np.concatenate([b.center, b.size, b.yaw[:, None]], axis=1).astype(np.float32),
+                        velocity=np.zeros((n, 2), np.float32), det_label=ann.detection_label,
+                        occ_label=b.label.astype(np.uint8), instance=b.instance.astype(str),
+                        num_lidar_pts=ann.num_lidar_pts, visibility=ann.visibility,
+                        future=np.repeat(b.center[:, None, :2], 6, axis=1).astype(np.float32),
+                        future_valid=np.ones((n, 6), np.uint8))
+    line = np.stack([np.linspace(-20, 20, 20), np.full(20, 6.0)], axis=1)[None].astype(np.float32)
+    np.savez_compressed(folder / "map.npz", polylines=line, labels=np.array([0], np.int64))
+    manifest = {"format": "gaussianad-labels", "format_version": 1, "grid": DEFAULT_GRID.to_dict(), "config": {},
+                "samples": [{"token": _TOKEN, "scene": _SCENE, "flags": {"occupancy": True}}]}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.fixture(scope="module")
+def label_store(keyframe_root, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("labels")
+    _write_label_store(root, NuScenesSource(keyframe_root, "v1.0-mini"))
+    return root
+
+
+def test_label_store_with_dataroot_writes_every_picture(label_store, keyframe_root, tmp_path):
+    r = _run(["--labels", str(label_store), "--sample", _TOKEN, "--dataroot", str(keyframe_root),
+              "--version", "v1.0-mini", "--out", str(tmp_path), "--camera-width", "320"])
+    assert r.exit_code == 0, r.output
+    names = ["bev.png", "bev_lidar.png", "occupancy_3d.png", "cameras_occupancy.png", "cameras_boxes.png",
+             "future.png", "visibility.png", "flow.png"]
+    for name in names:
+        assert (tmp_path / name).is_file(), (name, r.output)
+        assert str(tmp_path / name) in r.output
+    assert "(no " not in r.output
+    assert _png_size(tmp_path / "occupancy_3d.png") == (1100, 726)
+    assert _png_size(tmp_path / "cameras_occupancy.png") == (3 * 320 + 8, 26 + 2 * 180 + 4)
+
+
+def test_label_store_alone_and_small_palette_pictures(label_store, tmp_path):
+    r = _run(["--labels", str(label_store), "--out", str(tmp_path), "--palette-colors", "64", "--max-width", "600"])
+    assert r.exit_code == 0, r.output               # default sample: the manifest's first
+    assert "no cameras_occupancy.png: no camera images" in r.output
+    w, _ = _png_size(tmp_path / "bev.png")
+    assert w == 600
+    with open(tmp_path / "bev.png", "rb") as f:
+        header = f.read(26)
+    assert header[24:26] == bytes([8, 3])             # 8-bit palette PNG
+
+
+def test_bad_input_names_the_file(label_store, tmp_path):
+    import shutil
+
+    bad = tmp_path / "labels"
+    shutil.copytree(label_store, bad)
+    (bad / _SCENE / _TOKEN / "labels.npz").write_bytes(b"not a zip")
+    r = _run(["--labels", str(bad), "--sample", _TOKEN, "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    assert "labels.npz" in r.output and _TOKEN in r.output
+    r = _run(["--labels", str(bad), "--sample", "0" * 32, "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "sample not found" in r.output
+    r = _run(["--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "name a sample" in r.output
