@@ -103,4 +103,70 @@ def _from_labels(labels: Path, token: Optional[str], dataroot: Optional[Path], v
 
 
 def _from_shards(shards: Path, index: Optional[int], token: Optional[str]) -> VizSample:
-    raise DataError("reading shards is not available yet", shards, token, kind="unsupported")
+    """Find the sample (by position across the shards, or by token) and read it, images decoded."""
+    from shards.manifest import ShardManifest
+    from shards.reader import decode_images, open_shards
+
+    if shards.suffix == ".tar":
+        url, position, grid = str(shards), None, None
+    else:
+        manifest = ShardManifest.load(shards)
+        folder = shards if shards.is_dir() else shards.parent
+        entries = [(sh.name, s) for split in manifest.splits for sh in split.shards for s in sh.samples]
+        if token is not None:
+            hits = [e for e in entries if e[1].token == token]
+            if not hits:
+                raise DataError("sample not found in the shards' manifest", shards, token, kind="unknown_sample")
+            name, entry = hits[0]
+        else:
+            i = 0 if index is None else index
+            if not 0 <= i < len(entries):
+                raise DataError(f"--index {i} out of range: the shards hold {len(entries)} samples", shards,
+                                kind="unknown_sample")
+            name, entry = entries[i]
+        url, position, grid = str(folder / name), entry.position, manifest.grid
+    wanted = None
+    for i, s in enumerate(open_shards([url])):
+        if (token is not None and s.meta.token == token) or (token is None and i == (
+                position if position is not None else (index or 0))):
+            wanted = s
+            break
+    if wanted is None:
+        raise DataError("sample not found in the shard", url, token, kind="unknown_sample")
+    return _shard_to_viz(decode_images(wanted), grid)
+
+
+def _shard_to_viz(s, grid) -> VizSample:
+    """A decoded :class:`shards.sample.ShardSample` as a :class:`VizSample` (one conversion path: the
+    label-store arrays, keyed by the label-store file each shard member comes from)."""
+    from dataclasses import fields
+
+    import numpy as np
+
+    from datatools.geometry import invert_transform
+    from datatools.grid import GridSpec
+    from datatools.records import CAMERA_CHANNELS
+    from datatools.viz.inputs import sample_from_label_arrays, with_sensors
+    from datatools.viz.sample import CameraView
+    from shards.label_store import LABEL_FILES
+
+    groups = {"occ.npz": s.occupancy, "future.npz": s.future, "ego.npz": s.ego, "agents.npz": s.agents,
+              "map.npz": s.map}
+    arrays = {}
+    for member, file_name in LABEL_FILES:
+        group = groups.get(member)
+        if group is not None:
+            arrays[file_name] = {f.name: getattr(group, f.name) for f in fields(group)
+                                 if getattr(group, f.name) is not None}
+    if grid is None:  # a lone .tar: take the grid's shape from the occupancy, the default range otherwise
+        grid = GridSpec()
+        if s.occupancy is not None and tuple(s.occupancy.semantics.shape) != grid.shape:
+            raise DataError(f"a lone shard with a non-default grid {s.occupancy.semantics.shape}: give the shard "
+                            f"folder (its manifest has the grid)", s.meta.url, s.meta.token, kind="bad_labels")
+    cal = s.calib
+    viz = sample_from_label_arrays(s.meta.token, s.meta.scene, grid, arrays, cal.ego_from_lidar[:2, 3])
+    cams = tuple(CameraView(ch, s.images[i], np.asarray(cal.intrinsics[i], np.float64),
+                            invert_transform(np.asarray(cal.ego_from_cam[i], np.float64)))
+                 for i, ch in enumerate(CAMERA_CHANNELS) if cal.camera_present[i] and s.images is not None)
+    return with_sensors(viz, VizSample(s.meta.token, grid=grid, cameras=cams, points=None,
+                                       lidar_origin=cal.ego_from_lidar[:2, 3].copy()))

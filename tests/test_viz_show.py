@@ -133,3 +133,30 @@ def test_bad_input_names_the_file(label_store, tmp_path):
     assert r.exit_code == 2 and "sample not found" in r.output
     r = _run(["--out", str(tmp_path / "o")])
     assert r.exit_code != 0 and "name a sample" in r.output
+
+
+@pytest.mark.slow
+def test_shards_by_index_and_by_token_match_the_label_store(label_store, keyframe_root, tmp_path):
+    from shards.build import ShardConfig, write_shards
+
+    shard_dir = tmp_path / "shards"
+    write_shards(ShardConfig(keyframe_root, "v1.0-mini", label_store, shard_dir, fsync=False, progress=False))
+    by_index = tmp_path / "a"
+    r = _run(["--shards", str(shard_dir), "--index", "0", "--out", str(by_index), "--camera-width", "320"])
+    assert r.exit_code == 0, r.output
+    for name in ("bev.png", "occupancy_3d.png", "cameras_occupancy.png", "cameras_boxes.png", "future.png",
+                 "visibility.png", "flow.png"):
+        assert (by_index / name).is_file(), (name, r.output)
+    # The same pictures from the label store and its dataroot: the shard carries the same arrays.
+    ref = tmp_path / "ref"
+    assert _run(["--labels", str(label_store), "--sample", _TOKEN, "--dataroot", str(keyframe_root), "--version",
+                 "v1.0-mini", "--out", str(ref), "--camera-width", "320"]).exit_code == 0
+    for name in ("bev.png", "occupancy_3d.png", "future.png", "cameras_occupancy.png"):
+        a, b = cv2.imread(str(by_index / name)), cv2.imread(str(ref / name))
+        assert a.shape == b.shape and np.abs(a.astype(int) - b.astype(int)).mean() < 0.5, name
+    by_token = tmp_path / "b"
+    tar = next(shard_dir.glob("*.tar"))
+    r = _run(["--shards", str(tar), "--sample", _TOKEN, "--out", str(by_token)])
+    assert r.exit_code == 0 and (by_token / "bev.png").is_file(), r.output
+    r = _run(["--shards", str(shard_dir), "--index", "5", "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "out of range" in r.output
