@@ -30,7 +30,7 @@ import numpy as np
 
 from datatools.grid import GridSpec
 
-__all__ = ["RayVoxels", "traverse_rays", "lidar_visibility", "CameraView", "camera_pixel_stride",
+__all__ = ["RayVoxels", "traverse_rays", "lidar_visibility", "CameraView", "camera_pixel_stride", "frustum_max_range",
            "camera_rays", "camera_visibility", "VisibilityConfig"]
 
 
@@ -72,12 +72,24 @@ class RayVoxels:
 class _Block:
     """Crossings of one kind (start voxels, or x / y / z plane crossings) for a set of rays.
 
-    ``count[i]`` consecutive entries of ``voxel`` (and ``t``) belong to the i-th ray, in increasing t.
+    ``count[i]`` consecutive entries of ``voxel`` and ``j`` belong to the i-th ray. The ``j``-th
+    crossing of ray ``i`` happens at ``t = t_first[i] + j * t_step[i]``: within a block a ray's
+    crossings are evenly spaced in t, so t is only computed for the few crossings that need it.
     """
 
     count: np.ndarray
     voxel: np.ndarray
-    t: np.ndarray | None
+    j: np.ndarray
+    t_first: np.ndarray
+    t_step: np.ndarray
+
+    def t(self, entries: np.ndarray, owners: np.ndarray) -> np.ndarray:
+        """Ray parameter of crossings ``entries`` (indices into this block) of rays ``owners``."""
+        return self.t_first[owners] + self.j[entries] * self.t_step[owners]
+
+    def owners(self, entries: np.ndarray) -> np.ndarray:
+        """The ray (index into the block's rays) of each of ``entries`` (sorted indices)."""
+        return np.searchsorted(np.cumsum(self.count), entries, side="right")
 
 
 def traverse_rays(origins: np.ndarray, directions: np.ndarray, t_start: np.ndarray | float,
@@ -96,9 +108,9 @@ def traverse_rays(origins: np.ndarray, directions: np.ndarray, t_start: np.ndarr
         float32 voxel units (about 1e-5 of a voxel).
     """
     rays = _Rays.build(origins, directions, grid)
-    keep, blocks = _crossing_blocks(rays, np.arange(rays.n), t_start, t_end, grid, with_t=True)
+    keep, blocks = _crossing_blocks(rays, np.arange(rays.n), t_start, t_end, grid)
     ray = np.concatenate([np.repeat(keep, b.count) for b in blocks])
-    t = np.concatenate([b.t for b in blocks]).astype(np.float64)
+    t = np.concatenate([np.repeat(b.t_first, b.count) + b.j * np.repeat(b.t_step, b.count) for b in blocks])
     voxel = np.concatenate([b.voxel for b in blocks]).astype(np.int64)
     return RayVoxels(ray, t, voxel)
 
@@ -146,7 +158,7 @@ class _Rays:
 
 
 def _crossing_blocks(rays: _Rays, sel: np.ndarray, t_start: np.ndarray | float, t_end: np.ndarray | float,
-                     grid: GridSpec, with_t: bool) -> tuple[np.ndarray, list[_Block]]:
+                     grid: GridSpec) -> tuple[np.ndarray, list[_Block]]:
     """The kernel of the traversal: the crossings of rays ``sel`` over ``[t_start, t_end]`` in four
     blocks (start voxels, then the x, y and z plane crossings), each listing a ray's crossings
     contiguously, rays in order and, per ray, in increasing ``t``.
@@ -171,7 +183,8 @@ def _crossing_blocks(rays: _Rays, sel: np.ndarray, t_start: np.ndarray | float, 
         ia = np.floor(p0[a] + dv[a] * t_lo).astype(np.int32)
         np.clip(ia, 0, shape[a] - 1, out=ia)
         start += ia * np.int32(strides[a])
-    blocks = [_Block(np.ones(len(keep), np.int64), start, t_lo.astype(np.float32) if with_t else None)]
+    k = len(keep)
+    blocks = [_Block(np.ones(k, np.int64), start, np.zeros(k, np.int32), t_lo, np.zeros(k))]
     for a in range(3):
         up = dv[a] > 0
         i0 = np.floor(p0[a] + dv[a] * t_lo).astype(np.int64)
@@ -181,7 +194,7 @@ def _crossing_blocks(rays: _Rays, sel: np.ndarray, t_start: np.ndarray | float, 
         count = np.where(dv[a] == 0, 0, np.maximum(np.where(up, i1 - i0, i0 - i1), 0))
         total = int(count.sum())
         if total == 0:
-            blocks.append(_Block(count, np.zeros(0, np.int32), np.zeros(0, np.float32) if with_t else None))
+            blocks.append(_Block(count, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(k), np.zeros(k)))
             continue
         j = np.arange(total, dtype=np.int32) - np.repeat((np.cumsum(count) - count).astype(np.int32), count)
         sign = np.where(up, 1, -1)
@@ -204,11 +217,7 @@ def _crossing_blocks(rays: _Rays, sel: np.ndarray, t_start: np.ndarray | float, 
             np.clip(ib, 0, shape[b] - 1, out=ib)
             ib *= np.int32(strides[b])
             flat += ib
-        t = None
-        if with_t:
-            t = np.repeat(t_first.astype(np.float32), count)
-            t += jf * np.repeat(t_step.astype(np.float32), count)
-        blocks.append(_Block(count, flat, t))
+        blocks.append(_Block(count, flat, j, t_first, t_step))
     return keep, blocks
 
 
@@ -232,7 +241,7 @@ def lidar_visibility(points: np.ndarray, origin: np.ndarray, grid: GridSpec,
         # return's voxel (if inside the grid) is the last one listed.
         d = pts[s:s + config.ray_chunk] - origin
         rays = _Rays.build(origin, d, grid)
-        _, blocks = _crossing_blocks(rays, np.arange(rays.n), 0.0, 1.0, grid, with_t=False)
+        _, blocks = _crossing_blocks(rays, np.arange(rays.n), 0.0, 1.0, grid)
         for b in blocks:
             mask[b.voxel] = 1
     return mask.reshape(grid.shape)
@@ -283,6 +292,43 @@ def _grid_corners(grid: GridSpec) -> np.ndarray:
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
+def frustum_max_range(view: CameraView, grid: GridSpec) -> float:
+    """Farthest distance from the camera centre to a point of the grid inside its viewing pyramid.
+
+    The intersection of the grid's box and the pyramid is a convex polytope, so the farthest point
+    is one of its vertices: a box corner inside the pyramid, a box edge crossing a side plane of
+    the pyramid, or a pyramid edge (an image corner's ray) leaving the box. All are computed
+    exactly; the result bounds the distance of every voxel a ray of this camera can reach.
+    """
+    cam_from_frame = np.linalg.inv(view.frame_from_cam)
+    k_inv = np.linalg.inv(view.intrinsic)
+    corners_px = np.array([[0, 0, 1], [view.width, 0, 1], [view.width, view.height, 1], [0, view.height, 1]], float)
+    edges_cam = corners_px @ k_inv.T
+    normals = np.array([np.cross(edges_cam[i], edges_cam[(i + 1) % 4]) for i in range(4)])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    if normals @ np.array([0.0, 0.0, 1.0]) @ np.ones(4) < 0:  # keep them pointing into the pyramid
+        normals = -normals
+    box = _grid_corners(grid) @ cam_from_frame[:3, :3].T + cam_from_frame[:3, 3]
+    cand = [box]
+    for a in range(8):
+        for b in range(a + 1, 8):
+            if bin(a ^ b).count("1") != 1:  # box edges join corners that differ on one axis
+                continue
+            da, db = normals @ box[a], normals @ box[b]
+            cross = (da * db) < 0
+            w = da[cross] / (da[cross] - db[cross])
+            cand.append(box[a] + w[:, None] * (box[b] - box[a]))
+    pts = np.concatenate(cand)
+    inside = np.all(pts @ normals.T >= -1e-9, axis=1)
+    best = float(np.linalg.norm(pts[inside], axis=1).max()) if inside.any() else 0.0
+    # The image corners' rays, to where they leave the box.
+    dirs = edges_cam @ view.frame_from_cam[:3, :3].T
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    rays = _Rays.build(view.frame_from_cam[:3, 3], dirs, grid)
+    exits = rays.leave[rays.enter < rays.leave]
+    return max(best, float(exits.max()) if len(exits) else 0.0)
+
+
 def camera_rays(view: CameraView, grid: GridSpec, stride_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rays of one camera through a lattice of image points, in the label frame.
 
@@ -295,8 +341,7 @@ def camera_rays(view: CameraView, grid: GridSpec, stride_px: float | None = None
     """
     origin = view.frame_from_cam[:3, 3].copy()
     if stride_px is None:
-        max_range = float(np.linalg.norm(_grid_corners(grid) - origin, axis=1).max())
-        stride_px = camera_pixel_stride(view.intrinsic, grid, max_range)
+        stride_px = camera_pixel_stride(view.intrinsic, grid, max(frustum_max_range(view, grid), 1.0))
     nu = int(np.ceil(view.width / stride_px)) + 1
     nv = int(np.ceil(view.height / stride_px)) + 1
     u, v = np.meshgrid(np.linspace(0.0, view.width, nu), np.linspace(0.0, view.height, nv), indexing="xy")
@@ -339,21 +384,27 @@ def _cast_until_hit(origin: np.ndarray, dirs: np.ndarray, occ: np.ndarray, grid:
     for lo, hi in zip(bands[:-1], bands[1:]):
         if len(alive) == 0:
             return
-        keep, blocks = _crossing_blocks(rays, alive, lo, hi, grid, with_t=True)
+        keep, blocks = _crossing_blocks(rays, alive, lo, hi, grid)
         # Each block lists a ray's crossings in increasing t, so a ray's first occupied crossing in
         # a block is its first blocked entry there; the earliest over the blocks is where it stops.
-        first = np.full(len(keep), np.inf, np.float32)
+        first = np.full(len(keep), np.inf)
         for b in blocks:
             blocked = np.flatnonzero(occ[b.voxel])
             if len(blocked) == 0:
                 continue
-            owner = np.searchsorted(np.cumsum(b.count), blocked, side="right")
+            owner = b.owners(blocked)
             lead = np.ones(len(blocked), bool)
             lead[1:] = owner[1:] != owner[:-1]
             ray = owner[lead]  # unique within a block
-            first[ray] = np.minimum(first[ray], b.t[blocked[lead]])
+            first[ray] = np.minimum(first[ray], b.t(blocked[lead], ray))
         for b in blocks:
-            seen = b.t <= np.repeat(first, b.count)
+            # Crossing j of a ray is seen when its t is at most the ray's first hit: j <= j_max. The
+            # small slack keeps the hit voxel itself (t computed the same way) on rounding.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                j_max = np.floor((first - b.t_first) / b.t_step + 1e-6)
+            j_max = np.where(b.t_step == 0, np.where(b.t_first <= first, 0, -1), j_max)
+            j_max = np.nan_to_num(j_max, nan=-1, posinf=2 ** 30, neginf=-1).astype(np.int64)
+            seen = b.j <= np.repeat(j_max, b.count)
             mask[b.voxel[seen]] = 1
         stopped = np.zeros(rays.n, bool)
         stopped[keep[np.isfinite(first)]] = True

@@ -215,3 +215,20 @@ def test_camera_mask_of_the_real_keyframe(realdata_dir):
     top = DEFAULT_GRID.points_to_index(np.array([[0.9, 0.0, 2.9]]))[0]
     assert mask[tuple(top)] == 0
     assert mask.sum() > 20_000
+
+
+def test_frustum_range_bounds_every_voxel_in_view():
+    from labels.visibility import frustum_max_range
+
+    grid = GridSpec((-20.0, -20.0, -2.0), (20.0, 20.0, 4.0), (0.5, 0.5, 0.5))
+    for view in (_front_camera(), _front_camera(position=(-0.5, 0.3, 1.6), yaw=2.4)):
+        r = frustum_max_range(view, grid)
+        cam_from_frame = np.linalg.inv(view.frame_from_cam)
+        centres = grid.voxel_centers().reshape(-1, 3)
+        pc = centres @ cam_from_frame[:3, :3].T + cam_from_frame[:3, 3]
+        front = pc[:, 2] > 0
+        uv = pc[front] @ view.intrinsic.T
+        uv = uv[:, :2] / uv[:, 2:]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= view.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= view.height)
+        farthest = np.linalg.norm(pc[front][inside], axis=1).max()
+        assert farthest <= r <= farthest + 1.0  # tight: within a voxel diagonal or so
