@@ -12,6 +12,7 @@ Camera frame (nuScenes): x right, y down, z along the optical axis.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,7 @@ import numpy as np
 from datatools.geometry import make_transform
 from datatools.synth.materials import LAWN, PAINT_COLOR, ROAD, SKY_HORIZON, SKY_TOP
 from datatools.synth.primitives import Primitives
-from datatools.synth.raycast import GROUND, NO_HIT, cast_rays
+from datatools.synth.raycast import GROUND, NO_HIT, Hits, cast_rays
 from datatools.synth.world import SceneWorld, World
 
 __all__ = ["CameraSpec", "CAMERAS", "Render", "render"]
@@ -88,6 +89,8 @@ class Render:
         global_from_ego: ``(4, 4)`` ego pose at ``timestamp``.
         visible: ``(A,)`` int64 pixels showing each agent of the scene.
         unoccluded: ``(A,)`` int64 pixels each agent would cover if nothing were in front of it.
+        depth: ``(H, W)`` float32 camera-frame z of the surface seen at each pixel, metres (inf: sky).
+        owner: ``(H, W)`` int32 agent index seen at each pixel, -1 for structure, ground and sky.
     """
 
     image: np.ndarray
@@ -95,6 +98,8 @@ class Render:
     global_from_ego: np.ndarray
     visible: np.ndarray
     unoccluded: np.ndarray
+    depth: np.ndarray
+    owner: np.ndarray
 
 
 _EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
@@ -143,6 +148,17 @@ def _candidate_pairs(prims: Primitives, cam_from_global: np.ndarray, k: np.ndarr
     return row * width + col, pid
 
 
+@functools.lru_cache(maxsize=16)
+def _pixel_rays(cam: CameraSpec, width: int, height: int) -> np.ndarray:
+    """Unit ray of every pixel centre ``(H * W, 3)`` in the camera frame, row-major. Cached, read-only."""
+    k = cam.intrinsic(width, height)
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d.setflags(write=False)
+    return d
+
+
 def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray) -> np.ndarray:
     """Deterministic pseudo-random value in [0, 1) per integer lattice point."""
     h = (ix.astype(np.int64) * 73856093) ^ (iy.astype(np.int64) * 19349663) ^ (iz.astype(np.int64) * 83492791)
@@ -186,10 +202,7 @@ def render(world: World, scene: SceneWorld, cam: CameraSpec, lidar_timestamp_us:
     cam_from_global = np.linalg.inv(global_from_cam)
     k = cam.intrinsic(width, height)
     prims = world.primitives(scene, ts)
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    d_cam = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
-    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
-    dirs = d_cam @ global_from_cam[:3, :3].T
+    dirs = _pixel_rays(cam, width, height) @ global_from_cam[:3, :3].T
     origin = global_from_cam[:3, 3]
     pair_ray, pair_prim = _candidate_pairs(prims, cam_from_global, k, width, height)
     hits = cast_rays(origin, dirs, prims, pair_ray, pair_prim, world.town.road_z, _MAX_RANGE)
@@ -197,8 +210,10 @@ def render(world: World, scene: SceneWorld, cam: CameraSpec, lidar_timestamp_us:
     owner = np.where(hits.prim >= 0, prims.owner[np.maximum(hits.prim, 0)], -1)
     visible = np.bincount(owner[owner >= 0], minlength=n_agents).astype(np.int64)
     unoccluded = _unoccluded(origin, dirs, prims, pair_ray, pair_prim, n_agents)
-    image = _shade(world, hits, prims, origin, dirs, ts)
-    return Render(image.reshape(height, width, 3), ts, global_from_ego, visible, unoccluded)
+    image = _shade(world, hits, prims, origin, dirs)
+    z_cam = (hits.t * _pixel_rays(cam, width, height)[:, 2]).astype(np.float32)
+    return Render(image.reshape(height, width, 3), ts, global_from_ego, visible, unoccluded,
+                  z_cam.reshape(height, width), owner.astype(np.int32).reshape(height, width))
 
 
 def _unoccluded(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, pair_ray: np.ndarray,
@@ -216,8 +231,8 @@ def _unoccluded(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, pair_ra
     return np.bincount(owners, minlength=n_agents).astype(np.int64)
 
 
-def _shade(world: World, hits, prims: Primitives, origin: np.ndarray, dirs: np.ndarray, ts: int) -> np.ndarray:
-    n = len(dirs)
+def _shade(world: World, hits: Hits, prims: Primitives, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` uint8 RGB of each pixel ray."""
     sky = np.asarray(SKY_HORIZON, np.float64)[None] + np.clip(dirs[:, 2:3] * 3, 0, 1) * (
         np.asarray(SKY_TOP, np.float64) - np.asarray(SKY_HORIZON, np.float64))[None]
     color = sky.copy()
@@ -241,10 +256,10 @@ def _shade(world: World, hits, prims: Primitives, origin: np.ndarray, dirs: np.n
     nrm = hits.normal[idx]
     lambert = np.clip((nrm * _SUN[None]).sum(axis=1), 0, 1)
     shade = 0.45 + 0.55 * lambert
-    tex = 0.82 + 0.12 * _value_noise(p, 0.9) + 0.08 * _value_noise(p, 0.17)
+    grain = _hash01(*np.floor(p / 0.12).T)
+    tex = 0.82 + 0.12 * _value_noise(p, 0.9) + 0.08 * grain
     c = albedo * (shade * tex)[:, None]
     haze = np.clip(t / _MAX_RANGE, 0, 1)[:, None] ** 1.5
     c = c * (1 - haze) + sky[idx] * haze
     color[idx] = c
-    del n, ts
     return np.clip(np.round(color), 0, 255).astype(np.uint8)

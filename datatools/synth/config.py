@@ -121,6 +121,7 @@ class SynthConfig:
 
 
 NUSCENES_SIZED = SynthConfig(scenes=1, samples=40, sweeps_per_keyframe=9, turn_scenes=(0,), val_scenes=0,
-                             lidar=LidarSpec(azimuth_steps=1300), agent_density=1.5)
+                             lidar=LidarSpec(azimuth_steps=1900), agent_density=1.5)
 """The benchmark preset: one nuScenes-sized scene (40 keyframes, 9 sweeps between them, about 35k
-points a sweep) with a turn."""
+points a sweep: the ray grid is denser in azimuth than an HDL-32E's 1084 steps because rays into
+the sky return nothing) with a turn."""

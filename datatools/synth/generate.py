@@ -32,6 +32,7 @@ from datatools.synth.cameras import CAMERAS, render
 from datatools.synth.config import SynthConfig
 from datatools.synth.lidar import LidarScan, ego_from_lidar, scan
 from datatools.synth.mapgen import build_map, write_map_expansion, write_raster
+from datatools.synth.npz import save_npz
 from datatools.synth.summary import SynthSummary
 from datatools.synth.truth import truth_occupancy
 from datatools.synth.world import SceneWorld, World, build_world
@@ -278,7 +279,7 @@ def _write_keyframe(world: World, scene: SceneWorld, k: int, sc: LidarScan, sd_t
         frame = truth_occupancy(world, scene, ts, config.truth_grid)
         path = out / "truth" / scene.name / f"{sample_tokens[k]}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, semantics=frame.semantics, flow=frame.flow)
+        save_npz(path, semantics=frame.semantics, flow=frame.flow)
 
 
 def _scene_text(scene: SceneWorld) -> str:

@@ -12,6 +12,7 @@ Sensor frame (nuScenes LIDAR_TOP): x to the right of the car, y forward, z up.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,12 +61,16 @@ class LidarScan:
     hits_per_owner: np.ndarray
 
 
+@functools.lru_cache(maxsize=4)
 def _ray_grid(spec: LidarSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit directions ``(W * B, 3)`` in the sensor frame, ordered column-major (azimuth, then ring)."""
+    """Unit directions ``(W * B, 3)`` in the sensor frame, ordered column-major (azimuth, then ring);
+    also the beam elevations and column azimuths, radians. Cached: read-only arrays."""
     elev = np.deg2rad(np.linspace(spec.elevation_min, spec.elevation_max, spec.beams))
     azim = 2 * np.pi * np.arange(spec.azimuth_steps) / spec.azimuth_steps
     e, a = np.meshgrid(elev, azim)  # (W, B)
     dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)
+    for arr in (dirs, elev, azim):
+        arr.setflags(write=False)
     return dirs, elev, azim
 
 

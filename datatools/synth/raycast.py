@@ -70,6 +70,7 @@ def cast_rays(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, pair_ray:
         rays = pair_ray[start:start + _PAIR_CHUNK]
         pid = pair_prim[start:start + _PAIR_CHUNK]
         kinds = prims.kind[pid]
+        found = []
         for kind, kernel in ((KIND_BOX, _box), (KIND_CYLINDER, _cylinder), (KIND_SPHERE, _sphere)):
             sel = np.flatnonzero(kinds == kind)
             if len(sel) == 0:
@@ -77,20 +78,14 @@ def cast_rays(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, pair_ray:
             r, p = rays[sel], pid[sel]
             t, nrm = kernel(origin, dirs[r], prims.center[p], prims.half[p], prims.yaw[p])
             ok = np.isfinite(t) & (t <= max_range)
-            r, p, t, nrm = r[ok], p[ok], t[ok], nrm[ok]
-            if len(r) == 0:
-                continue
-            # Nearest first: sort by (ray, t) and keep the first entry of each ray.
-            order = np.lexsort((t, r))
-            r, p, t, nrm = r[order], p[order], t[order], nrm[order]
-            first = np.ones(len(r), bool)
-            first[1:] = r[1:] != r[:-1]
-            r, p, t, nrm = r[first], p[first], t[first], nrm[first]
-            closer = t < best_t[r]
-            r, p, t, nrm = r[closer], p[closer], t[closer], nrm[closer]
-            best_t[r] = t
-            best_p[r] = p
-            normal[r] = nrm
+            if ok.any():
+                found.append((r[ok], p[ok], t[ok], nrm[ok]))
+                # Nearest hit per ray: an unbuffered minimum (much cheaper than sorting the pairs).
+                np.minimum.at(best_t, r[ok], t[ok])
+        for r, p, t, nrm in found:
+            win = t == best_t[r]
+            best_p[r[win]] = p[win]
+            normal[r[win]] = nrm[win]
     return Hits(best_t, best_p, normal)
 
 
