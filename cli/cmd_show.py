@@ -34,6 +34,8 @@ def show(
     hide_3d: list[int] = typer.Option([], "--hide-3d", help="Occupancy id left out of the 3D view (repeatable)."),
     azimuth: float = typer.Option(-150.0, "--azimuth", help="3D view: direction to the camera, degrees from +x."),
     elevation: float = typer.Option(40.0, "--elevation", help="3D view: camera elevation, degrees."),
+    extent_3d: Optional[float] = typer.Option(None, "--extent-3d", min=1.0,
+                                              help="3D view: only |x|, |y| <= this many metres (default: whole grid)."),
 ) -> None:
     """Write PNG pictures of one sample: BEV with legend, 3D voxels, cameras with projections, future, masks, flow."""
     sources = [name for name, value in (("--labels", labels), ("--shards", shards)) if value is not None]
@@ -56,7 +58,8 @@ def show(
             viz = _from_dataroot(dataroot, version, sample)
         result = render_sample(viz, out, ShowOptions(camera_width=camera_width, max_width=max_width,
                                                      palette_colors=palette_colors, azimuth_deg=azimuth,
-                                                     elevation_deg=elevation, hide_3d=tuple(hide_3d)))
+                                                     elevation_deg=elevation, hide_3d=tuple(hide_3d),
+                                                     extent_3d=extent_3d))
     except DataError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -42,7 +42,8 @@ def keyframe_root(realdata_dir: Path) -> Path:
 def test_real_keyframe_from_the_dataroot_alone(keyframe_root, tmp_path):
     r = _run(["--dataroot", str(keyframe_root), "--version", "v1.0-mini", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
-    assert str(tmp_path / "bev.png") in r.output and str(tmp_path / "cameras_boxes.png") in r.output
+    for name in ("bev.png", "cameras_boxes.png", "cameras_lidar.png"):
+        assert str(tmp_path / name) in r.output
     assert "no occupancy_3d.png: no occupancy" in r.output
     assert _png_size(tmp_path / "cameras_boxes.png") == (3 * 533 + 2 * 4, 26 + 2 * 300 + 4)
     assert _png_size(tmp_path / "bev.png")[1] == 26 + 874
@@ -100,7 +101,7 @@ def test_label_store_with_dataroot_writes_every_picture(label_store, keyframe_ro
               "--version", "v1.0-mini", "--out", str(tmp_path), "--camera-width", "320"])
     assert r.exit_code == 0, r.output
     names = ["bev.png", "bev_lidar.png", "occupancy_3d.png", "cameras_occupancy.png", "cameras_boxes.png",
-             "future.png", "visibility.png", "flow.png"]
+             "cameras_lidar.png", "future.png", "visibility.png", "flow.png"]
     for name in names:
         assert (tmp_path / name).is_file(), (name, r.output)
         assert str(tmp_path / name) in r.output

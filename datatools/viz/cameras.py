@@ -241,7 +241,8 @@ def render_camera_mosaic(cameras: Sequence[CameraView], boxes: Optional[Boxes3D]
             n = draw_occupancy_on_image(img, cam, surface[0], surface[1], float(min(grid.voxel_size)))
             notes.append(f"{n} voxels")
         if points is not None:
-            n = draw_points_on_image(img, cam, points, radius=1)
+            # Dots of 3 px on full-size tiles, 1 px on small ones, so the photo stays visible.
+            n = draw_points_on_image(img, cam, points, radius=1 if width >= 500 else 0)
             notes.append(f"{n} points")
         if boxes is not None:
             n = draw_boxes_on_image(img, cam, boxes)

@@ -15,16 +15,17 @@ from datatools.supervision import OCC_UNKNOWN
 __all__ = [
     "UNKNOWN_COLOR", "EMPTY_COLOR", "BACKGROUND", "FOREGROUND", "MAP_COLORS", "HISTORY_COLOR",
     "FUTURE_COLOR", "PLAN_COLOR", "EGO_COLOR", "COMMAND_NAMES", "occupancy_lut", "occupancy_rgb",
-    "occupancy_legend_entries", "map_legend_entries", "class_name",
+    "occupancy_legend_entries", "map_legend_entries", "class_name", "overlay_colors",
 ]
 
 UNKNOWN_COLOR = (96, 96, 96)
 """Occupied voxel of unknown class (value 255, samples without lidarseg). A darker grey than
 ``other_flat`` (139, 137, 137) so the two stay apart."""
 
-EMPTY_COLOR = (24, 24, 30)
-"""Background for empty (17) and outside-the-grid space: near black, so that every class colour,
-including the near-white ``manmade`` and the white box outlines, stands out."""
+EMPTY_COLOR = (44, 44, 52)
+"""Background for empty (17) and outside-the-grid space: a dark slate, so that every class colour
+(including the near-white ``manmade``, and ``noise``, which is black) and the white box outlines
+stand out."""
 
 BACKGROUND = (16, 16, 20)
 """Canvas outside the plot area (margins, legend)."""
@@ -98,3 +99,11 @@ def occupancy_legend_entries(counts: dict[int, int] | None = None) -> list[tuple
 def map_legend_entries() -> list[tuple[str, tuple[int, int, int]]]:
     """Legend rows for the map polyline classes."""
     return [(f"map: {name}", MAP_COLORS[name]) for name in MAP_CLASSES]
+
+
+def overlay_colors() -> np.ndarray:
+    """``(K, 3)`` uint8: every flat colour the pictures draw with (classes, map, trajectories, text,
+    backgrounds). Palette PNGs keep these exactly, so a class colour survives quantisation."""
+    cols = [*occupancy_lut()[[*range(OCC_EMPTY), OCC_UNKNOWN]], EMPTY_COLOR, BACKGROUND, FOREGROUND,
+            *MAP_COLORS.values(), HISTORY_COLOR, FUTURE_COLOR, PLAN_COLOR, EGO_COLOR, (0, 0, 0)]
+    return np.unique(np.asarray(cols, np.uint8).reshape(-1, 3), axis=0)

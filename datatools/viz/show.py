@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 from tqdm import tqdm
@@ -29,6 +30,7 @@ class ShowOptions:
         palette_colors: 0 for full-colour PNGs; up to 256 for small palette PNGs (documentation).
         azimuth_deg, elevation_deg: direction of the 3D view (see :class:`OrthoCamera`).
         hide_3d: occupancy ids left out of the 3D view (e.g. ``(11,)``: the road).
+        extent_3d: the 3D view shows only ``|x|, |y| <=`` this many metres (None: the whole grid).
         shade_height: darken lower voxels in the BEV to show relief.
     """
 
@@ -38,6 +40,7 @@ class ShowOptions:
     azimuth_deg: float = -150.0
     elevation_deg: float = 40.0
     hide_3d: tuple[int, ...] = ()
+    extent_3d: Optional[float] = None
     shade_height: bool = False
 
 
@@ -68,7 +71,8 @@ def render_sample(sample: VizSample, out_dir: Path | str, options: ShowOptions =
     - ``bev_lidar.png``: LiDAR points from above with boxes (when there is occupancy too).
     - ``occupancy_3d.png``: oblique shaded 3D render of the occupied voxels.
     - ``cameras_occupancy.png``: the six images with the occupancy's visible voxels projected.
-    - ``cameras_boxes.png``: the six images with box wireframes (and LiDAR points when present).
+    - ``cameras_boxes.png``: the six images with box wireframes (white dots: corners).
+    - ``cameras_lidar.png``: the six images with the LiDAR points, coloured by depth.
     - ``future.png``: future occupancy T..T+F side by side.
     - ``visibility.png``: ``mask_lidar`` / ``mask_camera`` and the masked occupancy.
     - ``flow.png``: per-voxel flow, colour-coded, with arrows.
@@ -97,19 +101,21 @@ def render_sample(sample: VizSample, out_dir: Path | str, options: ShowOptions =
         None if has_sem and s.points is not None else "needs both occupancy and points (else bev.png has them)")
     job("occupancy_3d.png", "oblique shaded 3D render of the occupied voxels",
         lambda: render_voxels_3d(s.semantics, s.grid, camera=OrthoCamera(options.azimuth_deg, options.elevation_deg),
-                                 hide=options.hide_3d, title=f"occupancy 3D - {title}"),
+                                 hide=options.hide_3d, extent=options.extent_3d, title=f"occupancy 3D - {title}"),
         None if has_sem else "no occupancy")
     cams = s.cameras
     job("cameras_occupancy.png", "camera images with the occupancy projected",
         lambda: render_camera_mosaic(cams, semantics=s.semantics, grid=s.grid, width=options.camera_width,
                                      title=f"occupancy projected into the cameras - {title}"),
         None if cams and has_sem else ("no camera images" if not cams else "no occupancy"))
-    job("cameras_boxes.png", "camera images with boxes (and LiDAR points) projected",
-        lambda: render_camera_mosaic(cams, boxes=s.boxes, points=s.points, width=options.camera_width,
-                                     title=f"boxes{' and LiDAR points' if s.points is not None else ''} "
-                                           f"projected into the cameras - {title}"),
-        None if cams and (s.boxes is not None or s.points is not None) else
-        ("no camera images" if not cams else "no boxes or points"))
+    job("cameras_boxes.png", "camera images with the boxes projected",
+        lambda: render_camera_mosaic(cams, boxes=s.boxes, width=options.camera_width,
+                                     title=f"boxes projected into the cameras - {title}"),
+        None if cams and s.boxes is not None else ("no camera images" if not cams else "no boxes"))
+    job("cameras_lidar.png", "camera images with the LiDAR points projected (colour = depth)",
+        lambda: render_camera_mosaic(cams, points=s.points, width=options.camera_width,
+                                     title=f"LiDAR points projected into the cameras (colour = depth) - {title}"),
+        None if cams and s.points is not None else ("no camera images" if not cams else "no LiDAR points"))
     job("future.png", "future occupancy T..T+F",
         lambda: render_future_sequence(s.semantics, s.future_semantics, s.future_valid, s.grid,
                                        title=f"future occupancy (current ego frame) - {title}"),

@@ -27,7 +27,7 @@ from datatools.grid import GridSpec
 from datatools.viz.legend import put_text, titled
 from datatools.viz.palette import BACKGROUND, EGO_COLOR, occupancy_lut
 
-__all__ = ["OrthoCamera", "ScreenFit", "fit_grid", "visible_faces", "face_shade", "render_voxels_3d"]
+__all__ = ["OrthoCamera", "ScreenFit", "fit_grid", "crop_xy", "visible_faces", "face_shade", "render_voxels_3d"]
 
 # Unit-cube face corners (in voxel units from the voxel's min corner) for the 6 axis directions,
 # each listed counter-clockwise when seen from outside.
@@ -101,6 +101,22 @@ def face_shade(direction: np.ndarray, light: tuple[float, float, float], ambient
     return float(ambient + (1 - ambient) * max(0.0, float(np.asarray(direction, np.float64) @ ldir)))
 
 
+def crop_xy(semantics: np.ndarray, grid: GridSpec, extent: float) -> tuple[np.ndarray, GridSpec]:
+    """The part of a grid within ``extent`` metres of the origin in x and y (whole voxels), as a new grid.
+
+    Returns:
+        The cropped ``(X', Y', Z)`` array (a view) and its :class:`GridSpec`.
+    """
+    lo, vs = np.asarray(grid.range_min), np.asarray(grid.voxel_size)
+    start = np.clip(np.floor((-extent - lo[:2]) / vs[:2]).astype(int), 0, np.asarray(grid.shape[:2]))
+    stop = np.clip(np.ceil((extent - lo[:2]) / vs[:2]).astype(int), 0, np.asarray(grid.shape[:2]))
+    if np.any(stop <= start):
+        raise ValueError(f"extent {extent} m leaves nothing of the grid {grid.point_cloud_range}")
+    new_lo = (lo[0] + start[0] * vs[0], lo[1] + start[1] * vs[1], lo[2])
+    new_hi = (lo[0] + stop[0] * vs[0], lo[1] + stop[1] * vs[1], grid.range_max[2])
+    return semantics[start[0]:stop[0], start[1]:stop[1]], GridSpec(new_lo, new_hi, grid.voxel_size)
+
+
 def visible_faces(occupied: np.ndarray, camera: OrthoCamera) -> list[tuple[int, np.ndarray]]:
     """The faces that can be seen: facing ``camera`` and next to an empty voxel (or the grid edge).
 
@@ -125,7 +141,8 @@ def visible_faces(occupied: np.ndarray, camera: OrthoCamera) -> list[tuple[int, 
 def render_voxels_3d(semantics: np.ndarray, grid: GridSpec, width: int = 1100, height: int = 700,
                      camera: Optional[OrthoCamera] = None, hide: tuple[int, ...] = (),
                      light: tuple[float, float, float] = (-0.35, 0.45, 0.82), ambient: float = 0.45,
-                     supersample: int = 2, edges: bool = True, title: str = "") -> np.ndarray:
+                     supersample: int = 2, edges: bool = True, extent: Optional[float] = None,
+                     title: str = "") -> np.ndarray:
     """An oblique shaded render of the occupied voxels.
 
     Args:
@@ -137,9 +154,13 @@ def render_voxels_3d(semantics: np.ndarray, grid: GridSpec, width: int = 1100, h
         hide: values not to draw (e.g. ``(11,)`` to lift the road off the picture).
         light: direction towards the light, ego frame; ``ambient``: the light every face gets.
         edges: draw a thin darker outline on each face (only where a voxel is at least 6 px wide).
+        extent: only the voxels within ``extent`` metres of the ego in x and y, framed to fill the
+            picture (None: the whole grid).
     Returns:
         ``(H, W, 3)`` uint8 RGB.
     """
+    if extent is not None:
+        semantics, grid = crop_xy(semantics, grid, extent)
     camera = camera or OrthoCamera()
     ss = max(1, int(supersample))
     img = np.empty((height * ss, width * ss, 3), np.uint8)
@@ -185,7 +206,7 @@ def render_voxels_3d(semantics: np.ndarray, grid: GridSpec, width: int = 1100, h
 
 def _draw_ego_and_axes(img: np.ndarray, camera: OrthoCamera, scale: float, offset: np.ndarray,
                        grid: GridSpec, ss: int) -> None:
-    """Ego footprint as a wireframe box at the origin, an x/y/z triad, and a 10 m bar along +x."""
+    """Ego footprint as a wireframe box at the origin, and an x/y/z triad of known lengths."""
     def px(p: np.ndarray) -> np.ndarray:
         xy, _ = camera.project(p)
         return np.round(xy * scale + offset).astype(np.int32)
@@ -198,12 +219,19 @@ def _draw_ego_and_axes(img: np.ndarray, camera: OrthoCamera, scale: float, offse
         for ring in (base, top):
             cv2.line(img, tuple(px(ring[a])), tuple(px(ring[b])), EGO_COLOR, ss, cv2.LINE_AA)
         cv2.line(img, tuple(px(base[a])), tuple(px(top[a])), EGO_COLOR, ss, cv2.LINE_AA)
-    origin = np.array([grid.range_min[0], grid.range_max[1], grid.range_min[2]])
+    # The axis triad sits in the bottom-left corner of the picture, drawn to the same scale as the scene.
+    h = img.shape[0]
+    zero, _ = camera.project(np.zeros(3))
+    tips = [(camera.project(np.eye(3)[a] * (10.0 if a < 2 else 5.0))[0] - zero) * scale for a in range(3)]
+    reach = np.min(np.minimum(np.stack(tips), 0.0), axis=0)   # how far left / up the arrows go
+    base_px = np.array([max(70 * ss, 24 * ss - reach[0]), h - 60 * ss], np.float64)
     for axis, (name, color) in enumerate([("x", (255, 80, 80)), ("y", (80, 255, 80)), ("z", (90, 140, 255))]):
-        end = origin.copy()
-        end[axis] += 10.0 if axis < 2 else 5.0
-        cv2.arrowedLine(img, tuple(px(origin)), tuple(px(end)), color, 2 * ss, cv2.LINE_AA, tipLength=0.15)
-        e = px(end)
-        put_text(img, name, (int(e[0]) + 4 * ss, int(e[1]) - 4 * ss), color, scale=0.5 * ss, thickness=ss)
-    put_text(img, "10 m", tuple(px(origin + [5.0, 0, 0]) + np.array([-14 * ss, 22 * ss])), scale=0.45 * ss,
+        unit = np.zeros(3)
+        unit[axis] = 10.0 if axis < 2 else 5.0
+        tip, _ = camera.project(unit)
+        end = base_px + (tip - zero) * scale
+        cv2.arrowedLine(img, tuple(np.round(base_px).astype(int)), tuple(np.round(end).astype(int)), color, 2 * ss,
+                        cv2.LINE_AA, tipLength=0.15)
+        put_text(img, name, (int(end[0]) + 4 * ss, int(end[1]) - 4 * ss), color, scale=0.5 * ss, thickness=ss)
+    put_text(img, "x, y: 10 m, z: 5 m", (int(base_px[0]) - 50 * ss, int(base_px[1]) + 24 * ss), scale=0.42 * ss,
              thickness=ss)
