@@ -45,7 +45,11 @@ def shard(
     from shards.build import ShardConfig, write_shards
     from shards.plan import ShardLimits
 
-    config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(parse_size(maxsize), maxcount), workers,
+    try:
+        size = parse_size(maxsize)
+    except typer.BadParameter as exc:
+        raise typer.BadParameter(exc.message, param_hint="--maxsize") from None
+    config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(size, maxcount), workers,
                          strict, overwrite, progress=not quiet)
     try:
         summary = write_shards(config)
