@@ -85,3 +85,26 @@ def test_composite_has_what_the_pair_has():
     assert full.shape[0] > occ_only.shape[0] + 500
     with pytest.raises(ValueError):
         render_prediction(PredictionPair("tok", occ_pred=truth))
+
+
+def test_future_comparison_and_detection_colours():
+    from datatools.classes import OCC_COLORS
+    from datatools.viz.compare import render_future_comparison
+    from datatools.viz.palette import detection_to_occ
+    from datatools.viz.sample import boxes_from_detections
+
+    np.testing.assert_array_equal(detection_to_occ(np.array([0, 8, 9, -1])), [4, 7, 8, 0])  # car, ped, cone
+    b = boxes_from_detections(np.zeros((2, 7)), np.array([1, 3]))
+    np.testing.assert_array_equal(b.label, [10, 3])                                         # truck, bus
+    truth = np.stack([_empty()] * 3)
+    truth[:, 100:110, 100:110, 3] = 4
+    pred = truth.copy()
+    pred[1] = OCC_EMPTY
+    img = render_future_comparison(pred, truth, np.array([1, 1, 0], bool))
+    panel_w, panel_h = 34 + 200 + 8, 26 + 6 + 200 + 30
+    assert img.shape[:2] == (26 + 2 * panel_h + 6, 3 * panel_w + 2 * 6)
+    # Step T+2: the car (x, y in 0..5 m) is in the truth row, not in the prediction row.
+    u = 1 * (panel_w + 6) + 34 + int((50 - 2.5) * 2)   # 1 px per 0.5 m voxel
+    v = 26 + 26 + 6 + int((50 - 2.5) * 2)
+    np.testing.assert_array_equal(img[v, u], OCC_COLORS[4])
+    assert not (img[v + panel_h + 6, u] == OCC_COLORS[4]).all()

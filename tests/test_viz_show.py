@@ -161,3 +161,10 @@ def test_shards_by_index_and_by_token_match_the_label_store(label_store, keyfram
     assert r.exit_code == 0 and (by_token / "bev.png").is_file(), r.output
     r = _run(["--shards", str(shard_dir), "--index", "5", "--out", str(tmp_path / "c")])
     assert r.exit_code == 2 and "out of range" in r.output
+
+
+def test_show_is_registered_in_gaussianad_data():
+    from cli.data import app
+
+    r = CliRunner().invoke(app, ["show", "--help"])
+    assert r.exit_code == 0 and "--labels" in r.output and "--shards" in r.output

@@ -34,7 +34,7 @@ from datatools.viz.sample import EgoMotion
 
 __all__ = [
     "ERROR_COLORS", "occupancy_errors", "render_occupancy_comparison", "render_boxes_comparison",
-    "render_plan_comparison", "PredictionPair", "render_prediction",
+    "render_plan_comparison", "render_future_comparison", "PredictionPair", "render_prediction",
 ]
 
 ERROR_COLORS: dict[str, tuple[int, int, int]] = {
@@ -223,6 +223,42 @@ def render_plan_comparison(pred: np.ndarray, truth: np.ndarray, truth_valid: Opt
     return titled(titled(out, caption, scale=0.45), title) if caption else titled(out, title)
 
 
+def render_future_comparison(pred: np.ndarray, truth: np.ndarray, valid: Optional[np.ndarray] = None,
+                             grid: GridSpec = DEFAULT_GRID, step_seconds: float = 0.5, pixels_per_voxel: int = 1,
+                             caption: str = "") -> np.ndarray:
+    """4D forecasting: true future occupancy (top row) over the predicted one (bottom row), T+1..T+F.
+
+    Args:
+        pred, truth: ``(F, X, Y, Z)`` uint8 occupancy ids in the current ego frame.
+        valid: ``(F,)`` bool; steps without truth show a grey panel in both rows.
+    Returns:
+        ``(H, W, 3)`` uint8 RGB.
+    """
+    pred = np.asarray(pred, np.uint8)
+    truth = np.asarray(truth, np.uint8)
+    if pred.shape != truth.shape or pred.shape[1:] != grid.shape:
+        raise ValueError(f"future prediction {pred.shape} and truth {truth.shape} must be (F, {grid.shape})")
+    ok = np.ones(len(truth), bool) if valid is None else np.asarray(valid, bool)
+    view = BevView.for_grid(grid, pixels_per_voxel, margin=(34, 6, 8, 30))
+    rows = []
+    for name, seq in (("truth", truth), ("prediction", pred)):
+        panels = []
+        for k, (sem, good) in enumerate(zip(seq, ok), start=1):
+            img = view.canvas()
+            if good:
+                view.paste_plot(img, occupancy_plot(view, grid, sem))
+            else:
+                u0, v0 = view.plot_origin
+                pw, ph = view.plot_size
+                img[v0:v0 + ph, u0:u0 + pw] = (60, 60, 66)
+            view.draw_axes(img, tick=50.0)
+            panels.append(titled(img, f"{name} T+{k} ({k * step_seconds:g} s)", scale=0.42))
+        rows.append(hstack(panels))
+    out = vstack(rows)
+    title = "future occupancy: truth (top) vs prediction (bottom), current ego frame"
+    return titled(titled(out, caption, scale=0.45), title) if caption else titled(out, title)
+
+
 def _xyz(traj: np.ndarray) -> np.ndarray:
     out = np.zeros((len(traj), 3))
     out[:, :min(3, traj.shape[1])] = traj[:, :3]
@@ -239,7 +275,8 @@ class PredictionPair:
         boxes_pred, boxes_true: :class:`Boxes3D` (``datatools.viz.sample.boxes_from_array`` builds them
             from ``(N, 7)`` arrays); ``box_scores`` ``(N_pred,)``; ``score_threshold`` for drawing.
         plan_pred, plan_true: ``(T, 2+)`` waypoints; ``plan_valid`` ``(T,)``; ``command`` int.
-        captions: optional text per panel: keys ``occupancy``, ``boxes``, ``plan``.
+        future_pred, future_true: ``(F, X, Y, Z)`` future occupancy ids; ``future_valid`` ``(F,)``.
+        captions: optional text per panel: keys ``occupancy``, ``boxes``, ``plan``, ``future``.
     """
 
     token: str = ""
@@ -255,6 +292,9 @@ class PredictionPair:
     plan_true: Optional[np.ndarray] = None
     plan_valid: Optional[np.ndarray] = None
     command: int = -1
+    future_pred: Optional[np.ndarray] = None
+    future_true: Optional[np.ndarray] = None
+    future_valid: Optional[np.ndarray] = None
     captions: Optional[dict] = None
 
 
@@ -279,6 +319,9 @@ def render_prediction(pair: PredictionPair) -> np.ndarray:
                                             pair.boxes_true, pair.occ_true, pair.grid, caption=caps.get("plan", "")))
     if lower:
         parts.append(hstack(lower))
+    if pair.future_pred is not None and pair.future_true is not None:
+        parts.append(render_future_comparison(pair.future_pred, pair.future_true, pair.future_valid, pair.grid,
+                                              caption=caps.get("future", "")))
     if not parts:
         raise ValueError("PredictionPair has no prediction with its truth (occupancy, boxes or plan)")
     out = vstack(parts, gap=10)

@@ -9,13 +9,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from datatools.classes import MAP_CLASSES, OCC_CLASSES, OCC_COLORS, OCC_EMPTY, OCC_NUM_CLASSES
+from datatools.classes import (
+    DETECTION_CLASSES,
+    MAP_CLASSES,
+    OCC_CLASSES,
+    OCC_COLORS,
+    OCC_EMPTY,
+    OCC_NUM_CLASSES,
+)
 from datatools.supervision import OCC_UNKNOWN
 
 __all__ = [
     "UNKNOWN_COLOR", "EMPTY_COLOR", "BACKGROUND", "FOREGROUND", "MAP_COLORS", "HISTORY_COLOR",
     "FUTURE_COLOR", "PLAN_COLOR", "EGO_COLOR", "COMMAND_NAMES", "occupancy_lut", "occupancy_rgb",
-    "occupancy_legend_entries", "map_legend_entries", "class_name", "overlay_colors",
+    "occupancy_legend_entries", "map_legend_entries", "class_name", "overlay_colors", "detection_to_occ",
 ]
 
 UNKNOWN_COLOR = (96, 96, 96)
@@ -107,3 +114,13 @@ def overlay_colors() -> np.ndarray:
     cols = [*occupancy_lut()[[*range(OCC_EMPTY), OCC_UNKNOWN]], EMPTY_COLOR, BACKGROUND, FOREGROUND,
             *MAP_COLORS.values(), HISTORY_COLOR, FUTURE_COLOR, PLAN_COLOR, EGO_COLOR, (0, 0, 0)]
     return np.unique(np.asarray(cols, np.uint8).reshape(-1, 3), axis=0)
+
+
+_DET_TO_OCC = np.array([OCC_CLASSES.index(name) for name in DETECTION_CLASSES], np.int64)
+
+
+def detection_to_occ(det_labels: np.ndarray) -> np.ndarray:
+    """Detection labels (index into :data:`DETECTION_CLASSES`, -1 none) -> occupancy ids ``(N,)`` int64,
+    so predicted boxes take the colour of the same class in the occupancy table (0 for -1)."""
+    d = np.asarray(det_labels, np.int64)
+    return np.where(d >= 0, _DET_TO_OCC[np.clip(d, 0, len(_DET_TO_OCC) - 1)], 0)

@@ -15,7 +15,7 @@ import numpy as np
 from datatools.boxes import Boxes3D
 from datatools.grid import DEFAULT_GRID, GridSpec
 
-__all__ = ["CameraView", "EgoMotion", "MapLayer", "VizSample", "boxes_from_array"]
+__all__ = ["CameraView", "EgoMotion", "MapLayer", "VizSample", "boxes_from_array", "boxes_from_detections"]
 
 
 @dataclass(frozen=True)
@@ -129,3 +129,11 @@ def boxes_from_array(boxes: np.ndarray, labels: np.ndarray | None = None) -> Box
     lab = np.zeros(n, np.int64) if labels is None else np.asarray(labels, np.int64).reshape(n)
     return Boxes3D(b[:, :3].copy(), b[:, 3:6].copy(), b[:, 6].copy(), np.full((n, 2), np.nan), lab,
                    np.array([""] * n, dtype=object))
+
+
+def boxes_from_detections(boxes: np.ndarray, det_labels: np.ndarray) -> Boxes3D:
+    """Like :func:`boxes_from_array` for a detector's output: ``det_labels`` index
+    :data:`datatools.classes.DETECTION_CLASSES` and are turned into occupancy ids for colour."""
+    from datatools.viz.palette import detection_to_occ
+
+    return boxes_from_array(boxes, detection_to_occ(det_labels))
