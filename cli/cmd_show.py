@@ -50,12 +50,8 @@ def show(
         if path is not None and not path.exists():
             raise typer.BadParameter(f"{name} {path} does not exist")
     try:
-        if shards is not None:
-            viz = _from_shards(shards, index, sample)
-        elif labels is not None:
-            viz = _from_labels(labels, sample, dataroot, version)
-        else:
-            viz = _from_dataroot(dataroot, version, sample)
+        viz = resolve_sample(labels=labels, shards=shards, index=index, dataroot=dataroot, version=version,
+                             sample=sample)
         result = render_sample(viz, out, ShowOptions(camera_width=camera_width, max_width=max_width,
                                                      palette_colors=palette_colors, azimuth_deg=azimuth,
                                                      elevation_deg=elevation, hide_3d=tuple(hide_3d),
@@ -67,6 +63,25 @@ def show(
         typer.echo(f"{pic.path}  ({pic.size[0]}x{pic.size[1]})  {pic.description}")
     for name, reason in result.skipped:
         typer.echo(f"  (no {name}: {reason})")
+
+
+def resolve_sample(labels: Optional[Path] = None, shards: Optional[Path] = None, index: Optional[int] = None,
+                   dataroot: Optional[Path] = None, version: str = "v1.0-trainval",
+                   sample: Optional[str] = None) -> VizSample:
+    """The sample ``show`` draws, from shards, a label store (plus a dataroot for images), or a dataroot.
+
+    For other front ends (``make demo``): ``render_sample(resolve_sample(...), out)``.
+
+    Raises:
+        DataError: a missing or unreadable store, shard or dataroot, or an unknown sample.
+    """
+    if shards is not None:
+        return _from_shards(shards, index, sample)
+    if labels is not None:
+        return _from_labels(labels, sample, dataroot, version)
+    if dataroot is None:
+        raise ValueError("resolve_sample needs labels, shards or a dataroot")
+    return _from_dataroot(dataroot, version, sample)
 
 
 def _from_dataroot(dataroot: Path, version: str, token: Optional[str]) -> VizSample:
