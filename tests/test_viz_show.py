@@ -168,3 +168,17 @@ def test_show_is_registered_in_gaussianad_data():
 
     r = CliRunner().invoke(app, ["show", "--help"])
     assert r.exit_code == 0 and "--labels" in r.output and "--shards" in r.output
+
+
+def test_missing_or_corrupt_image_names_the_file(keyframe_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(keyframe_root, root)
+    front = next((root / "samples" / "CAM_FRONT").glob("*.jpg"))
+    front.write_bytes(front.read_bytes()[:200])          # truncated JPEG: header only
+    r = _run(["--dataroot", str(root), "--version", "v1.0-mini", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and front.name in r.output and "cannot be decoded" in r.output
+    front.unlink()
+    r = _run(["--dataroot", str(root), "--version", "v1.0-mini", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and front.name in r.output and "missing" in r.output
