@@ -143,7 +143,7 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
     assert sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file()) == files
     for rel in files:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
-    generate(dataclasses.replace(_TINY, seed=4), c, progress=False)
+    generate(dataclasses.replace(_TINY, seed=4, cameras=False), c, progress=False)
     pcd = sorted((c / "samples" / "LIDAR_TOP").iterdir())[0]
     mine = sorted((a / "samples" / "LIDAR_TOP").iterdir())[0]
     assert pcd.read_bytes() != mine.read_bytes()

@@ -44,23 +44,22 @@ OUTPUTS = ("samples", "sweeps", "maps", "lidarseg", "truth", "synth_splits.json"
 """Top-level entries of a dataroot besides the version folder (what ``overwrite`` replaces)."""
 
 
-def annotated_keyframes(world: World, scene: SceneWorld) -> np.ndarray:
-    """``(A, K)`` bool: which agents are annotated at which keyframe.
+def annotated_keyframes(hits: np.ndarray) -> np.ndarray:
+    """Which agents are annotated at which keyframe, from their LiDAR hits.
 
-    An agent is annotated from the first to the last keyframe at which any part of it can be within
-    the LiDAR's range (so every LiDAR point on an agent has its box), with no gaps in between.
+    Like nuScenes, an object is annotated while it is observed: from the first to the last keyframe
+    at which its keyframe scan has at least one point on it, including the keyframes in between
+    (where it may be fully occluded, so a few annotations have ``num_lidar_pts == 0``).
+
+    Args:
+        hits: ``(A, K)`` int points on each agent in each keyframe scan.
+    Returns:
+        ``(A, K)`` bool.
     """
-    ts = scene.keyframe_timestamps()
-    if not scene.agents:
-        return np.zeros((0, len(ts)), bool)
-    lidar_xy = np.array([(world.global_from_ego(scene, int(t)) @ ego_from_lidar())[:2, 3] for t in ts])
-    out = np.zeros((len(scene.agents), len(ts)), bool)
-    for i, a in enumerate(scene.agents):
-        centres = a.center_at(scene.seconds(ts))
-        reach = world.config.lidar.max_range + 0.5 * float(np.linalg.norm(a.size)) + 1.0
-        near = np.linalg.norm(centres[:, :2] - lidar_xy, axis=1) <= reach
-        if near.any():
-            k = np.flatnonzero(near)
+    out = np.zeros(hits.shape, bool)
+    for i, row in enumerate(hits):
+        k = np.flatnonzero(row > 0)
+        if len(k):
             out[i, k[0]:k[-1] + 1] = True
     return out
 
@@ -114,8 +113,9 @@ def generate(config: SynthConfig, out: Path, overwrite: bool = False, progress: 
     log_tokens = []
     description_scenes = []
     for scene in world.scenes:
-        log_tokens.append(_write_scene(world, scene, tables, sensors, out, counts, bar))
-        description_scenes.append(_describe_scene(world, scene, tables))
+        token, annotated = _write_scene(world, scene, tables, sensors, out, counts, bar)
+        log_tokens.append(token)
+        description_scenes.append(_describe_scene(world, scene, tables, annotated))
     bar.close()
     tables.add("map", {"token": map_token, "log_tokens": log_tokens, "category": "semantic_prior",
                        "filename": f"maps/{map_token}.png"})
@@ -139,8 +139,8 @@ def generate(config: SynthConfig, out: Path, overwrite: bool = False, progress: 
 
 
 def _write_scene(world: World, scene: SceneWorld, tables: NuScenesTables, sensors: dict, out: Path,
-                 counts: dict, bar: tqdm) -> str:
-    """Write one scene's records and files; returns its log token."""
+                 counts: dict, bar: tqdm) -> tuple[str, np.ndarray]:
+    """Write one scene's records and files; returns its log token and the annotation mask ``(A, K)``."""
     config = world.config
     seed, name = config.seed, scene.name
     tok = tables.token
@@ -170,19 +170,22 @@ def _write_scene(world: World, scene: SceneWorld, tables: NuScenesTables, sensor
     tables.add("scene", {"token": scene.token, "log_token": log_token, "nbr_samples": scene.samples,
                          "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
                          "name": name, "description": _scene_text(scene)})
-    annotated = annotated_keyframes(world, scene)
-    ann_tokens = [[tok(f"sample_annotation/{name}/{a.name}/{k}") if annotated[i, k] else ""
-                   for k in range(scene.samples)] for i, a in enumerate(scene.agents)]
     scan_ts = scene.scan_timestamps()
     m = scene.sweeps_per_keyframe + 1
+    # Keyframe scans first: they decide which agents are annotated where (and so the annotation links).
+    key_scans = {j: scan(world, scene, int(scan_ts[j]), _scan_rng(config.seed, scene, j))
+                 for j in range(0, len(scan_ts), m)}
+    hits = np.stack([key_scans[j].hits_per_owner for j in sorted(key_scans)], axis=1)
+    annotated = annotated_keyframes(hits.reshape(len(scene.agents), scene.samples))  # (A, K)
+    ann_tokens = [[tok(f"sample_annotation/{name}/{a.name}/{k}") if annotated[i, k] else ""
+                   for k in range(scene.samples)] for i, a in enumerate(scene.agents)]
     lidar_tokens = [tok(f"sample_data/{name}/LIDAR_TOP/{j}") for j in range(len(scan_ts))]
     cam_tokens = {c.channel: [tok(f"sample_data/{name}/{c.channel}/{k}") for k in range(scene.samples)]
                   for c in CAMERAS}
     for j, ts in enumerate(scan_ts):
         key = j % m == 0
         k = j // m + (0 if key else 1)
-        rng = np.random.default_rng([seed, 2, scene.index, j])
-        sc = scan(world, scene, int(ts), rng)
+        sc = key_scans.pop(j) if key else scan(world, scene, int(ts), _scan_rng(seed, scene, j))
         folder = "samples" if key else "sweeps"
         filename = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{int(ts)}.pcd.bin"
         (out / filename).parent.mkdir(parents=True, exist_ok=True)
@@ -207,7 +210,12 @@ def _write_scene(world: World, scene: SceneWorld, tables: NuScenesTables, sensor
                                     "nbr_annotations": int(len(ks)),
                                     "first_annotation_token": ann_tokens[i][ks[0]],
                                     "last_annotation_token": ann_tokens[i][ks[-1]]})
-    return log_token
+    return log_token, annotated
+
+
+def _scan_rng(seed: int, scene: SceneWorld, j: int) -> np.random.Generator:
+    """The noise generator of scan ``j`` of ``scene``: independent of the order scans are made in."""
+    return np.random.default_rng([seed, 2, scene.index, j])
 
 
 def _add_sample_data(tables: NuScenesTables, token: str, sample_token: str, calib_token: str, ts: int, fmt: str,
@@ -288,10 +296,9 @@ def _scene_text(scene: SceneWorld) -> str:
     return f"Synthetic town drive, {what[scene.turn]}, {len(scene.agents)} agents{seg}"
 
 
-def _describe_scene(world: World, scene: SceneWorld, tables: NuScenesTables) -> dict:
+def _describe_scene(world: World, scene: SceneWorld, tables: NuScenesTables, annotated: np.ndarray) -> dict:
     """The analytic truth of one scene for ``truth/world.json``."""
     ts = scene.keyframe_timestamps()
-    annotated = annotated_keyframes(world, scene)
     ego = []
     for k, t in enumerate(ts):
         g = world.global_from_ego(scene, int(t))
@@ -308,7 +315,8 @@ def _describe_scene(world: World, scene: SceneWorld, tables: NuScenesTables) -> 
                        "velocity": [float(v) for v in a.velocity], "moving": a.moving,
                        "keyframes": [{"sample_token": tables.token(f"sample/{scene.name}/{k}"),
                                       "annotated": bool(annotated[i, k]),
-                                      "center": [float(v) for v in centres[k]]} for k in range(len(ts))]})
+                                      "center": [float(v) for v in centres[k]], "yaw": a.yaw,
+                                      "velocity": [float(v) for v in a.velocity]} for k in range(len(ts))]})
     return {"name": scene.name, "token": scene.token, "turn": scene.turn,
             "yaw_change_deg": float(np.rad2deg(yaws[-1] - yaws[0])), "lidarseg": scene.lidarseg,
             "ego": ego, "agents": agents}
