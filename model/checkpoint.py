@@ -12,6 +12,8 @@ code. Contents (keys of the saved dict):
 - ``schedule``: the learning-rate schedule's parameters (the rate itself is a function of ``step``);
 - ``rng``: Python, NumPy, torch CPU (and CUDA) generator states, as tensors;
 - ``counters``: skipped non-finite steps and similar run counters;
+- ``temporal``: the temporal encoder's state (scene-sequential runs; per frame ``means``,
+  ``features``, ``valid`` tensors), so a resumed run continues its scenes as if never stopped;
 - ``config``: JSON text of ``{"model": ..., "train": ..., "data": ...}``, the full configuration;
 - ``schema_version``: the shard schema version the run trained on; ``code_version``: the
   package version and git commit of the code that wrote it.
@@ -55,6 +57,7 @@ class Checkpoint:
     schedule: dict[str, Any]
     rng: dict[str, Any]
     counters: dict[str, int]
+    temporal: list[dict[str, torch.Tensor]]
     config: dict[str, Any]
     schema_version: int
     code_version: str
@@ -107,7 +110,8 @@ def restore_rng(state: dict[str, Any]) -> None:
 def save_checkpoint(path: Path | str, *, step: int, micro_batches: int, model: dict[str, torch.Tensor],
                     optimizer: dict[str, Any], scaler: dict[str, Any], schedule: dict[str, Any],
                     rng: dict[str, Any], counters: dict[str, int], config: dict[str, Any],
-                    schema_version: int, version: Optional[str] = None) -> Path:
+                    schema_version: int, version: Optional[str] = None,
+                    temporal: Optional[list[dict[str, torch.Tensor]]] = None) -> Path:
     """Write a checkpoint atomically (temporary file in the same folder + ``os.replace``).
 
     Args:
@@ -120,6 +124,7 @@ def save_checkpoint(path: Path | str, *, step: int, micro_batches: int, model: d
         config: the full configuration as plain JSON-able data.
         schema_version: shard schema version of the training data.
         version: code version string (default :func:`code_version`).
+        temporal: the temporal state's frames as tensors (empty when there is none).
     Returns:
         The path written.
     """
@@ -129,6 +134,7 @@ def save_checkpoint(path: Path | str, *, step: int, micro_batches: int, model: d
         "format": CHECKPOINT_FORMAT, "step": int(step), "micro_batches": int(micro_batches),
         "model": {k: v.detach().cpu() for k, v in model.items()}, "optimizer": optimizer, "scaler": scaler,
         "schedule": schedule, "rng": rng, "counters": {k: int(v) for k, v in counters.items()},
+        "temporal": [{k: v.detach().cpu() for k, v in f.items()} for f in (temporal or [])],
         "config": json.dumps(config, sort_keys=True), "schema_version": int(schema_version),
         "code_version": version if version is not None else code_version(),
     }
@@ -165,7 +171,8 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
         raise DataError(f"checkpoint format {found!r} is not {CHECKPOINT_FORMAT}", path, kind="bad_checkpoint")
     return Checkpoint(step=int(data["step"]), micro_batches=int(data["micro_batches"]), model=data["model"],
                       optimizer=data["optimizer"], scaler=data["scaler"], schedule=data["schedule"],
-                      rng=data["rng"], counters=dict(data["counters"]), config=json.loads(data["config"]),
+                      rng=data["rng"], counters=dict(data["counters"]), temporal=list(data.get("temporal", [])),
+                      config=json.loads(data["config"]),
                       schema_version=int(data["schema_version"]), code_version=str(data["code_version"]),
                       path=path)
 

@@ -29,7 +29,7 @@ class TrainConfig:
         accumulate: micro-batches per optimizer step (effective batch = batch_size x accumulate x ranks).
         lr: peak learning rate of AdamW.
         backbone_lr_mult: the image backbone's learning rate is ``lr x backbone_lr_mult``.
-        weight_decay: AdamW weight decay (not applied to norms, biases and embeddings).
+        weight_decay: AdamW weight decay, on every parameter (GaussianFormer's optimiser setting).
         betas, eps: AdamW moments and epsilon.
         warmup_steps, warmup_start: linear warm-up length and its starting factor.
         min_lr_ratio: the cosine ends at ``lr x min_lr_ratio``.

@@ -1,0 +1,91 @@
+"""`gaussianad-train`: train GaussianAD on webdataset shards (one process, or one rank of torchrun).
+
+    gaussianad-train --shards 'S/train-{000000..000123}.tar' --config tiny --steps 2000 --out RUN \\
+        train.batch_size=2 train.lr=1e-4 model.num_gaussians=8192 loss.occ_weight=2
+
+    torchrun --nproc_per_node 8 -m cli.train --manifest S/manifest.json --split train --config paper ...
+
+Overrides are ``group.key=value`` words after the options: ``train.*`` (model.train_config.TrainConfig),
+``model.*`` and ``loss.*`` (model.config). An unknown key is an error that lists the valid ones.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+
+
+def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
+    """``["train.lr=1e-4", "model.num_gaussians=64"]`` -> (model/loss overrides, train overrides)."""
+    model, train = {}, {}
+    for word in words:
+        key, sep, value = word.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"override {word!r} is not key=value")
+        group = key.split(".", 1)[0]
+        if group == "train":
+            train[key] = value
+        elif group in ("model", "loss"):
+            model[key] = value
+        else:
+            raise typer.BadParameter(f"override {word!r}: keys start with train., model. or loss.")
+    return model, train
+
+
+@app.command()
+def train_command(
+    overrides: Optional[List[str]] = typer.Argument(None, help="group.key=value (train.*, model.*, loss.*)"),
+    shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
+    manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
+    split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
+    config: str = typer.Option("tiny", help="model preset: tiny or paper"),
+    steps: Optional[int] = typer.Option(None, help="optimizer steps (same as train.steps=N)"),
+    out: Path = typer.Option(..., help="run folder: metrics.jsonl, checkpoints/, tensorboard/"),
+    resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
+    resume_from: Optional[Path] = typer.Option(None, help="continue from this checkpoint"),
+    progress: bool = typer.Option(True, help="show the progress bar"),
+) -> None:
+    """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/ and TensorBoard events."""
+    from datatools.errors import DataError
+    from model.config import build_config
+    from model.distributed import shutdown
+    from model.loader import resolve_data_source
+    from model.train import TrainingDiverged, TrainRun, resolve_resume, train
+    from model.train_config import build_train_config
+
+    model_over, train_over = split_overrides(list(overrides or []))
+    if steps is not None:
+        train_over["train.steps"] = str(steps)
+    try:
+        model_cfg = build_config(config, model_over)
+        train_cfg = build_train_config(train_over)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    try:
+        data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+        ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
+        summary = train(TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress))
+    except DataError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    except TrainingDiverged as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(3) from None
+    finally:
+        shutdown()
+    if summary.world_size == 1 or __import__("os").environ.get("RANK", "0") == "0":
+        typer.echo(f"trained steps {summary.first_step}..{summary.steps} in {summary.seconds:.1f} s "
+                   f"({summary.samples_per_s:.2f} samples/s, {summary.nonfinite_skips} non-finite steps skipped); "
+                   f"last loss {summary.last_loss:.4f}; checkpoint {summary.checkpoint}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
