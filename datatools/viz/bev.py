@@ -279,12 +279,7 @@ def render_bev(sample: VizSample, view: Optional[BevView] = None, legend: bool =
         draw_boxes(img, view, sample.boxes, futures=sample.box_futures, futures_valid=sample.box_futures_valid,
                    fill_alpha=0.0 if sample.semantics is not None else 0.35)
     draw_ego(img, view, sample.ego, sample.lidar_origin)
-    # Layers may overdraw the margins (a polyline leaving the plot): repaint them before the axes.
-    u0, v0 = view.plot_origin
-    pw, ph = view.plot_size
-    plot = img[v0:v0 + ph, u0:u0 + pw].copy()
-    img[:] = BACKGROUND
-    img[v0:v0 + ph, u0:u0 + pw] = plot
+    view.clear_margins(img)   # layers may run past the plot's edge (a polyline leaving the grid)
     view.draw_axes(img)
     what = "occupancy (top-most voxel per column)" if sample.semantics is not None else "LiDAR points (colour = height)"
     img = titled(img, f"BEV {what} - {sample.scene} {sample.token}", scale=0.5)
@@ -318,6 +313,7 @@ def render_points_bev(points: np.ndarray, boxes: Optional[Boxes3D] = None, view:
     if boxes is not None:
         draw_boxes(img, view, boxes, fill_alpha=0.35)
     draw_ego(img, view, None)
+    view.clear_margins(img)
     view.draw_axes(img)
     img = titled(img, title) if title else img
     return np.concatenate([img, _fit_height(colorbar_panel(height_colors(), POINT_Z_RANGE, "point height z"),

@@ -134,6 +134,16 @@ class BevView:
             raise ValueError(f"plot raster is {plot.shape[:2]}, the view's plot area is {(ph, pw)}")
         img[v0:v0 + ph, u0:u0 + pw] = plot
 
+    def clear_margins(self, img: np.ndarray) -> None:
+        """Repaint everything outside the plot area with the background (layers that ran past the
+        plot's edge), in place; call it before :meth:`draw_axes`."""
+        u0, v0 = self.plot_origin
+        pw, ph = self.plot_size
+        img[:v0] = BACKGROUND
+        img[v0 + ph:] = BACKGROUND
+        img[:, :u0] = BACKGROUND
+        img[:, u0 + pw:] = BACKGROUND
+
     def draw_axes(self, img: np.ndarray, tick: float = 10.0, scale_bar: float = 10.0) -> None:
         """Frame, ticks every ``tick`` metres labelled in metres, axis names, and a scale bar, in place."""
         u0, v0 = self.plot_origin

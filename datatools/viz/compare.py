@@ -159,6 +159,7 @@ def render_boxes_comparison(pred: Boxes3D, truth: Boxes3D, grid: GridSpec = DEFA
             for (u, v), sc in zip(view.to_pixel(shown.center[:, :2]), s):
                 put_text(img, f"{sc:.2f}", (int(u) + 6, int(v) - 6), _PRED_BOX, scale=0.35)
     draw_ego(img, view, None)
+    view.clear_margins(img)
     view.draw_axes(img)
     legend = legend_panel([(f"truth ({len(truth)})", _TRUE_BOX), (f"prediction ({int(keep.sum())}"
                           + (f", score >= {score_threshold:g}" if scores is not None else "") + ")", _PRED_BOX)],
@@ -214,6 +215,7 @@ def render_plan_comparison(pred: np.ndarray, truth: np.ndarray, truth_valid: Opt
             cv2.line(img, tuple(np.round(p).astype(int)), tuple(np.round(q).astype(int)), (200, 200, 200), 1,
                      cv2.LINE_AA)
             put_text(img, f"{l2[k]:.2f}", (int(p[0]) + 8, int(p[1]) + 4), PLAN_COLOR, scale=0.38)
+    view.clear_margins(img)
     view.draw_axes(img)
     rows = [("planned", PLAN_COLOR), ("true (hollow: invalid)", FUTURE_COLOR)]
     rows += [(f"L2 {k * step_seconds + step_seconds:g} s: " + ("-" if np.isnan(e) else f"{e:.2f} m"), PLAN_COLOR)
