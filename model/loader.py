@@ -450,8 +450,12 @@ class ShardStream(IterableDataset):
         return self._random(worker, workers)
 
     # ------------------------------------------------------------------------------ random mode
-    def _random(self, worker: int, workers: int) -> Iterator[Batch]:
+    def _random(self, loader_worker: int, workers: int) -> Iterator[Batch]:
         cfg = self.cfg
+        # The DataLoader takes batch j from its worker j % workers, starting at worker 0. A replayed
+        # stream starts at global batch skip_batches, so worker w plays the part ("logical worker")
+        # that produced batch skip_batches + w, w + workers, ... in the original run.
+        worker = (loader_worker + cfg.skip_batches) % workers
         mine = slot_shards(cfg.urls, cfg.rank, cfg.world_size, worker, workers)
         shard_rng = random.Random(_seed(cfg, worker, 1))
 
@@ -465,7 +469,7 @@ class ShardStream(IterableDataset):
 
             raw = wds.shuffle(cfg.shuffle_buffer, initial=cfg.shuffle_buffer,
                               rng=random.Random(_seed(cfg, worker, 2)))(raw)
-        # Batches of this worker already consumed: the DataLoader takes batch k from worker k % workers.
+        # Batches this logical worker produced before the replay point.
         done = max(cfg.skip_batches - worker + workers - 1, 0) // workers
         skip = done * cfg.batch_size
         pending: list[TrainSample] = []

@@ -32,6 +32,17 @@ MODEL_GRID_OVERRIDES = {
     "model.grid.range_min": "-20,-20,-4", "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "1,1,1",
 }
 """``tiny`` model overrides that match :data:`GRID` (prediction on a 1 m grid)."""
+MICRO_OVERRIDES = {
+    "model.image_size": "64,112", "model.num_gaussians": "256", "model.splat.max_radius": "2",
+    "model.embed_dim": "32", "model.fpn.channels": "32", "model.backbone.width": "16",
+    "model.heads.num_agent_queries": "16", "model.heads.num_map_queries": "8",
+    "model.label_grid.range_min": "-20,-20,-4", "model.label_grid.range_max": "20,20,4",
+    "model.grid.range_min": "-20,-20,-4", "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "2,2,2",
+    "model.heads.neck_voxel_size": "2", "model.encoder.self_voxel_size": "2",
+}
+"""A ``tiny`` model shrunk further (256 Gaussians, 32 channels, 2 m prediction voxels, 64 x 112 images)
+so that a CPU step takes about a second: for tests of the loop, not of the model's quality. Order
+matters (each override is validated in turn: ranges before voxel sizes)."""
 
 ALL = ("occupancy", "occupancy_semantics", "mask_camera", "flow", "future_occupancy", "detection", "motion",
        "planning", "map")
@@ -185,6 +196,16 @@ def build_shards(root: Path, scenes: int = 5, samples: int = 4, maxcount: int = 
         write_shards(ShardConfig(data, cfg.version, labels, shards, limits=ShardLimits(maxcount=maxcount),
                                  progress=False, fsync=False))
     return shards
+
+
+def mixed_flags(index: int) -> tuple[str, ...]:
+    """Every fourth sample has every label; the others only occupancy, only boxes, or only a trajectory."""
+    return (ALL, OCC_ONLY, BOXES_ONLY, TRAJ_ONLY)[index % 4]
+
+
+def shard_dir_urls(shards: Path) -> list[str]:
+    """Alias of :func:`shard_paths` (reads better where a folder is opened in order)."""
+    return shard_paths(shards)
 
 
 def shard_paths(shards: Path) -> list[str]:
