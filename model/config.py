@@ -1,0 +1,490 @@
+"""Model and loss configuration: frozen dataclasses, two presets, and validated dotted overrides.
+
+Presets are built by explicit functions, :func:`tiny_config` (CPU tests and the demo) and
+:func:`paper_config` (the published GaussianAD set-up). :func:`build_config` takes a preset name and
+overrides such as ``{"model.num_gaussians": "2048", "loss.occ_weight": 2}``; an unknown key or a
+value of the wrong type is rejected with an error that lists the keys that do exist.
+
+Units: metres, seconds, radians. Frames: the current keyframe's ego frame unless stated otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Union
+
+from datatools.grid import DEFAULT_GRID, GridSpec
+
+__all__ = [
+    "BackboneConfig", "FPNConfig", "EncoderConfig", "TemporalConfig", "SplatConfig", "HeadsConfig",
+    "ModelConfig", "LossConfig", "GaussianADConfig", "tiny_config", "paper_config", "build_config",
+    "preset_names", "config_to_dict", "config_from_dict", "OverrideValue",
+]
+
+OverrideValue = Union[str, int, float, bool, tuple, list]
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """ResNet image backbone.
+
+    Attributes:
+        depth: 18, 34, 50 or 101.
+        width: channels of the stem and of stage 1 (64 in torchvision; smaller only for ``tiny``,
+            which then cannot load published weights).
+        dcn_stages: per stage 1..4, whether the 3x3 conv of each bottleneck is a modulated
+            deformable convolution (DCNv2, plain PyTorch; bottleneck ResNets only).
+        out_indices: stages (0-based) whose outputs feed the FPN.
+        frozen_stages: -1 trains everything; 0 freezes the stem; k freezes the stem and stages 1..k.
+        norm_eval: keep BatchNorm in eval mode while training (frozen statistics, as mmdet does).
+        with_cp: gradient checkpointing per residual block (less memory, ~30 % more time).
+        caffe_style: mmdet's ``style='caffe'`` (stride in the bottleneck's 1x1 conv) with BGR 0..255
+            mean-subtracted input, as FCOS3D's ResNet-101-DCN weights expect; False for torchvision
+            weights.
+        pretrained: path of a torchvision- or mmdet-style checkpoint to load ("" loads nothing).
+    """
+
+    depth: int = 101
+    width: int = 64
+    dcn_stages: tuple[bool, bool, bool, bool] = (False, False, True, True)
+    out_indices: tuple[int, ...] = (1, 2, 3)
+    frozen_stages: int = 1
+    norm_eval: bool = True
+    with_cp: bool = False
+    caffe_style: bool = False
+    pretrained: str = ""
+
+
+@dataclass(frozen=True)
+class FPNConfig:
+    """Feature pyramid: ``num_levels`` outputs of ``channels`` each (extra levels by strided conv)."""
+
+    channels: int = 128
+    num_levels: int = 4
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Gaussian encoder blocks (self-encoding, image cross-attention, refinement).
+
+    Attributes:
+        num_blocks: encoder blocks.
+        num_groups: attention groups of the deformable cross-attention (channels split evenly).
+        num_learnable_points: key points per Gaussian predicted from its feature (besides the 7 fixed).
+        fixed_point_scale: the 6 fixed key points sit at ``±fixed_point_scale · σ`` on the local axes.
+        learnable_point_range: learned key points lie within ``±range · σ`` of the mean.
+        self_voxel_size: voxel edge (m) for the sparse-convolution self-encoding.
+        self_conv_layers: submanifold 3x3x3 convolutions per self-encoding.
+        max_mean_delta: bound (m) on the mean update of one refinement.
+        ffn_ratio: hidden width of the FFN as a multiple of the embedding width.
+        dropout: dropout in attention outputs and FFN.
+    """
+
+    num_blocks: int = 4
+    num_groups: int = 4
+    num_learnable_points: int = 6
+    fixed_point_scale: float = 1.0
+    learnable_point_range: float = 3.0
+    self_voxel_size: float = 0.5
+    self_conv_layers: int = 2
+    max_mean_delta: float = 2.0
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+
+
+@dataclass(frozen=True)
+class TemporalConfig:
+    """4D sparse-convolution fusion of the previous frames' Gaussians.
+
+    Attributes:
+        history_frames: previous keyframes kept in the temporal state (0 disables the history,
+            the fusion still runs on the current frame alone so every parameter is always used).
+        after_block: index of the encoder block after which the fusion runs.
+        voxel_size: voxel edge (m) of the (t, x, y, z) sparse grid.
+    """
+
+    history_frames: int = 4
+    after_block: int = 0
+    voxel_size: float = 0.5
+
+
+@dataclass(frozen=True)
+class SplatConfig:
+    """Gaussian-to-voxel splatting (see :mod:`model.splat`).
+
+    Attributes:
+        cutoff_sigma: a Gaussian reaches voxel centres within Mahalanobis distance ``k``.
+        max_radius: cap (voxels) on the half-width of the box of voxels a Gaussian is tested against.
+        chunk_pairs: (Gaussian, voxel) pairs processed at once; bounds the splatting memory.
+        eps: density floor of the empty-class rule (see :mod:`model.occupancy`).
+    """
+
+    cutoff_sigma: float = 3.0
+    max_radius: int = 4
+    chunk_pairs: int = 250_000
+    eps: float = 1e-4
+
+
+@dataclass(frozen=True)
+class HeadsConfig:
+    """Sparse neck, perception, motion, flow and planning heads.
+
+    Attributes:
+        neck_voxel_size: voxel edge (m) the Gaussians are voxelized at for the sparse 3D CNN.
+        num_agent_queries / num_map_queries: query counts.
+        decoder_layers: query-decoder layers for agents and map elements.
+        num_heads: attention heads of all query decoders.
+        map_points: points per map polyline (the data has 20).
+        map_range: ``(xmin, ymin, xmax, ymax)`` of the vector-map patch, ego frame.
+        num_modes: motion modes per agent.
+        future_steps: future keyframes (6 = 3 s at 2 Hz) of motion, flow and planning.
+        dt: seconds between keyframes.
+        planning_layers: decoder layers of the ego query.
+        use_ego_history: feed the ego's past waypoints to the planner (off in the paper's setting).
+        flow_max_step: bound (m) on one step of a Gaussian's predicted displacement.
+    """
+
+    neck_voxel_size: float = 0.5
+    num_agent_queries: int = 300
+    num_map_queries: int = 100
+    decoder_layers: int = 3
+    num_heads: int = 8
+    map_points: int = 20
+    map_range: tuple[float, float, float, float] = (-30.0, -15.0, 30.0, 15.0)
+    num_modes: int = 6
+    future_steps: int = 6
+    dt: float = 0.5
+    planning_layers: int = 3
+    use_ego_history: bool = False
+    flow_max_step: float = 10.0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The whole model.
+
+    Attributes:
+        image_size: ``(H, W)`` pixels of the input images the model is built for (any size that is a
+            multiple of 32 runs; this one is used by benchmarks and synthetic batches).
+        num_cameras: cameras per sample (6, order ``datatools.records.CAMERA_CHANNELS``).
+        grid: the grid occupancy is predicted on (same range as ``label_grid``; its voxel must be an
+            integer multiple of the label voxel, labels are pooled to it, see :mod:`model.label_pool`).
+        label_grid: the grid of the label store (the batch's occupancy arrays).
+        num_gaussians: Gaussians per sample.
+        embed_dim: feature width of Gaussians, FPN and queries.
+        scale_min / scale_max: bounds (m) of a Gaussian's standard deviations.
+        init_scale: initial standard deviation (m).
+        init_opacity: initial opacity.
+        prune_ratio: fraction of Gaussians removed at inference, lowest semantic confidence first.
+    """
+
+    image_size: tuple[int, int] = (896, 1600)
+    num_cameras: int = 6
+    grid: GridSpec = DEFAULT_GRID
+    label_grid: GridSpec = DEFAULT_GRID
+    num_gaussians: int = 25600
+    embed_dim: int = 128
+    scale_min: float = 0.08
+    scale_max: float = 0.64
+    init_scale: float = 0.5
+    init_opacity: float = 0.1
+    prune_ratio: float = 0.0
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    fpn: FPNConfig = field(default_factory=FPNConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)
+    splat: SplatConfig = field(default_factory=SplatConfig)
+    heads: HeadsConfig = field(default_factory=HeadsConfig)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and options. A weight of 0 switches its term off (it is then not computed).
+
+    Attributes:
+        occ_weight / occ_lovasz_weight: occupancy cross-entropy and Lovász-softmax.
+        occ_class_weights: cross-entropy weights of the 17 predicted classes in the order
+            ``1..16, empty``; empty tuple = all 1.
+        use_camera_mask: restrict occupancy losses to ``mask_camera`` where the sample has one.
+        det_cls_weight / det_box_weight: detection focal and L1 terms.
+        det_velocity_weight: weight of the velocity components inside the box L1.
+        map_cls_weight / map_pts_weight: vector-map focal and point terms.
+        motion_weight / motion_cls_weight: winner-takes-all regression and mode classification.
+        plan_weight: trajectory L1 (GenAD's planning regression); plan_yaw_weight scales its yaw part.
+        future_occ_weight / future_lovasz_weight: the future-scene objective against future labels.
+        future_repr_weight: against the representation from future observations (when given).
+        flow_weight: optional direct supervision of Gaussian flow by the label's voxel flow (not in
+            the paper; 0 by default).
+        focal_alpha / focal_gamma: focal-loss parameters of detection and map classification.
+        future_labels_in_future_frame: future labels are in each future keyframe's own ego frame
+            (the predicted Gaussians are moved there by the planned waypoints); False: in the
+            current ego frame (the planned transform is then not applied to the loss).
+    """
+
+    occ_weight: float = 1.0
+    occ_lovasz_weight: float = 1.0
+    occ_class_weights: tuple[float, ...] = ()
+    use_camera_mask: bool = True
+    det_cls_weight: float = 2.0
+    det_box_weight: float = 0.25
+    det_velocity_weight: float = 0.2
+    map_cls_weight: float = 2.0
+    map_pts_weight: float = 5.0
+    motion_weight: float = 0.2
+    motion_cls_weight: float = 0.2
+    plan_weight: float = 1.0
+    plan_yaw_weight: float = 0.5
+    future_occ_weight: float = 0.5
+    future_lovasz_weight: float = 0.5
+    future_repr_weight: float = 0.5
+    flow_weight: float = 0.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    future_labels_in_future_frame: bool = True
+
+
+@dataclass(frozen=True)
+class GaussianADConfig:
+    """A preset name plus the model and loss configuration (the trainer adds its own beside it)."""
+
+    name: str
+    model: ModelConfig
+    loss: LossConfig
+
+
+def paper_config() -> GaussianADConfig:
+    """The paper's set-up: ResNet-101-DCN (caffe style, as FCOS3D's weights), FPN 4 x 128, 25,600
+    Gaussians, 4 blocks, 1600x896 input, the 200x200x16 grid at 0.5 m, 4 frames of history."""
+    model = ModelConfig(backbone=BackboneConfig(caffe_style=True))
+    return _validated(GaussianADConfig(name="paper", model=model, loss=LossConfig()))
+
+
+def tiny_config() -> GaussianADConfig:
+    """A CPU-sized model for tests and the demo.
+
+    4,096 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN), 96x160 images, occupancy on a 1 m grid
+    (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame.
+    """
+    grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
+    model = ModelConfig(
+        image_size=(96, 160), grid=grid, num_gaussians=4096, embed_dim=64,
+        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1,
+        backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
+                                out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),
+        fpn=FPNConfig(channels=64, num_levels=4),
+        encoder=EncoderConfig(num_blocks=2, num_groups=4, num_learnable_points=2, self_voxel_size=1.0,
+                              self_conv_layers=1, max_mean_delta=3.0, ffn_ratio=2, dropout=0.0),
+        temporal=TemporalConfig(history_frames=1, after_block=0, voxel_size=2.0),
+        splat=SplatConfig(cutoff_sigma=3.0, max_radius=3, chunk_pairs=250_000),
+        heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
+                          num_heads=4, num_modes=3, planning_layers=1),
+    )
+    return _validated(GaussianADConfig(name="tiny", model=model, loss=LossConfig()))
+
+
+_PRESETS: dict[str, Callable[[], GaussianADConfig]] = {"tiny": tiny_config, "paper": paper_config}
+
+
+def preset_names() -> tuple[str, ...]:
+    """Names :func:`build_config` accepts."""
+    return tuple(_PRESETS)
+
+
+def build_config(name: str, overrides: Mapping[str, OverrideValue] | None = None) -> GaussianADConfig:
+    """A preset with dotted-key overrides applied and validated.
+
+    Args:
+        name: ``"tiny"`` or ``"paper"``.
+        overrides: e.g. ``{"model.num_gaussians": "2048", "model.grid.voxel_size": "1,1,1",
+            "loss.occ_weight": 2}``. Strings are parsed to the field's type (``"true"``/``"false"``
+            for booleans, comma-separated values for tuples); other values must already have it.
+    Raises:
+        ValueError: unknown preset, unknown key (the message lists the valid ones), bad value, or a
+            combination that cannot work (e.g. a prediction grid that does not tile the label grid).
+    """
+    if name not in _PRESETS:
+        raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(_PRESETS)}")
+    cfg = _PRESETS[name]()
+    for key, value in (overrides or {}).items():
+        cfg = _set_path(cfg, key.split("."), value, key)
+    return _validated(cfg)
+
+
+def _set_path(obj: Any, parts: list[str], value: OverrideValue, full_key: str) -> Any:
+    names = [f.name for f in dataclasses.fields(obj)]
+    head = parts[0]
+    if head not in names or (head == "name" and isinstance(obj, GaussianADConfig)):
+        known = ", ".join(n for n in names if not (n == "name" and isinstance(obj, GaussianADConfig)))
+        raise ValueError(f"unknown config key {full_key!r}: {type(obj).__name__} has no field {head!r} "
+                         f"(known: {known})")
+    current = getattr(obj, head)
+    hint = typing.get_type_hints(type(obj))[head]
+    if len(parts) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"config key {full_key!r}: {head!r} is a {hint} value, it has no sub-keys")
+        new = _set_path(current, parts[1:], value, full_key)
+    else:
+        if dataclasses.is_dataclass(current):
+            sub = ", ".join(f.name for f in dataclasses.fields(current))
+            raise ValueError(f"config key {full_key!r} names a group; set one of its fields ({sub})")
+        new = _parse_value(value, hint, full_key)
+    try:
+        return dataclasses.replace(obj, **{head: new})
+    except ValueError as exc:
+        raise ValueError(f"config key {full_key!r}: {exc}") from exc
+
+
+def _parse_value(value: OverrideValue, hint: Any, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if isinstance(value, str):
+            text = value.strip().strip("()[]")
+            items: list[Any] = [v.strip() for v in text.split(",") if v.strip()] if text else []
+        elif isinstance(value, (tuple, list)):
+            items = list(value)
+        else:
+            raise ValueError(f"config key {key!r} needs a tuple, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            elem_types = [args[0]] * len(items)
+        else:
+            if len(items) != len(args):
+                raise ValueError(f"config key {key!r} needs {len(args)} values, got {len(items)}: {value!r}")
+            elem_types = list(args)
+        return tuple(_parse_scalar(v, t, key) for v, t in zip(items, elem_types))
+    return _parse_scalar(value, hint, key)
+
+
+def _parse_scalar(value: Any, typ: Any, key: str) -> Any:
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.strip().lower() in ("false", "0", "no", "off"):
+            return False
+        raise ValueError(f"config key {key!r} needs a boolean (true/false), got {value!r}")
+    if typ is int:
+        if isinstance(value, bool):
+            raise ValueError(f"config key {key!r} needs an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value.strip().replace("_", ""))
+            except ValueError:
+                pass
+        raise ValueError(f"config key {key!r} needs an integer, got {value!r}")
+    if typ is float:
+        if isinstance(value, bool):
+            raise ValueError(f"config key {key!r} needs a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value.strip())
+            except ValueError:
+                pass
+        raise ValueError(f"config key {key!r} needs a number, got {value!r}")
+    if typ is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError(f"config key {key!r} needs a string, got {value!r}")
+    raise ValueError(f"config key {key!r} has a type ({typ}) that cannot be overridden")
+
+
+def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
+    m = cfg.model
+    problems: list[str] = []
+    if m.backbone.depth not in (18, 34, 50, 101):
+        problems.append(f"model.backbone.depth must be 18, 34, 50 or 101, got {m.backbone.depth}")
+    if m.backbone.depth in (18, 34) and any(m.backbone.dcn_stages):
+        problems.append("model.backbone.dcn_stages needs a bottleneck ResNet (depth 50 or 101)")
+    if not m.backbone.out_indices or any(i not in (0, 1, 2, 3) for i in m.backbone.out_indices):
+        problems.append(f"model.backbone.out_indices must be stages 0..3, got {m.backbone.out_indices}")
+    if m.fpn.num_levels < len(m.backbone.out_indices):
+        problems.append("model.fpn.num_levels must be at least len(model.backbone.out_indices)")
+    if m.fpn.channels != m.embed_dim:
+        problems.append(f"model.fpn.channels ({m.fpn.channels}) must equal model.embed_dim ({m.embed_dim})")
+    if m.embed_dim % m.encoder.num_groups or m.embed_dim % m.heads.num_heads:
+        problems.append("model.embed_dim must be divisible by encoder.num_groups and heads.num_heads")
+    if m.num_gaussians < 1:
+        problems.append("model.num_gaussians must be positive")
+    if not 0 < m.scale_min <= m.init_scale <= m.scale_max:
+        problems.append("model needs 0 < scale_min <= init_scale <= scale_max")
+    if not 0 < m.init_opacity < 1:
+        problems.append("model.init_opacity must lie in (0, 1)")
+    if not 0 <= m.prune_ratio < 1:
+        problems.append("model.prune_ratio must lie in [0, 1)")
+    if m.grid.range_min != m.label_grid.range_min or m.grid.range_max != m.label_grid.range_max:
+        problems.append("model.grid and model.label_grid must cover the same range")
+    else:
+        for a in range(3):
+            ratio = m.grid.voxel_size[a] / m.label_grid.voxel_size[a]
+            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+                problems.append(f"model.grid voxel {m.grid.voxel_size} must be an integer multiple of the "
+                                f"label voxel {m.label_grid.voxel_size}")
+                break
+    if m.encoder.num_blocks < 1 or not 0 <= m.temporal.after_block < m.encoder.num_blocks:
+        problems.append("model.temporal.after_block must index an encoder block")
+    if m.temporal.history_frames < 0:
+        problems.append("model.temporal.history_frames must be >= 0")
+    if m.splat.cutoff_sigma <= 0 or m.splat.max_radius < 0 or m.splat.chunk_pairs < 1:
+        problems.append("model.splat needs cutoff_sigma > 0, max_radius >= 0, chunk_pairs >= 1")
+    h = m.heads
+    if h.map_range[0] >= h.map_range[2] or h.map_range[1] >= h.map_range[3]:
+        problems.append(f"model.heads.map_range must be (xmin, ymin, xmax, ymax), got {h.map_range}")
+    if min(h.num_agent_queries, h.num_map_queries, h.num_modes, h.future_steps, h.map_points) < 1:
+        problems.append("model.heads query, mode, step and point counts must be positive")
+    weights = cfg.loss.occ_class_weights
+    if weights and len(weights) != 17:
+        problems.append(f"loss.occ_class_weights needs 17 values (classes 1..16, empty), got {len(weights)}")
+    for f in dataclasses.fields(cfg.loss):
+        v = getattr(cfg.loss, f.name)
+        if f.name.endswith("_weight") and isinstance(v, float) and v < 0:
+            problems.append(f"loss.{f.name} must be >= 0")
+    if problems:
+        raise ValueError(f"invalid {cfg.name!r} config: " + "; ".join(problems))
+    return cfg
+
+
+def config_to_dict(cfg: Any) -> Any:
+    """A config (or any part of it) -> plain JSON-able dict (checkpoints record it)."""
+    if isinstance(cfg, GridSpec):
+        return {"range_min": list(cfg.range_min), "range_max": list(cfg.range_max),
+                "voxel_size": list(cfg.voxel_size)}
+    if dataclasses.is_dataclass(cfg):
+        return {f.name: config_to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, tuple):
+        return list(cfg)
+    return cfg
+
+
+def config_from_dict(data: Mapping[str, Any]) -> GaussianADConfig:
+    """Inverse of :func:`config_to_dict`; unknown keys raise ValueError."""
+    return _validated(_from_dict(GaussianADConfig, data, ""))
+
+
+def _from_dict(cls: Any, data: Any, prefix: str) -> Any:
+    if cls is GridSpec:
+        return GridSpec(tuple(data["range_min"]), tuple(data["range_max"]), tuple(data["voxel_size"]))
+    if not isinstance(data, Mapping):
+        raise ValueError(f"config {prefix or 'root'} must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown config keys under {prefix or 'root'}: {sorted(unknown)}")
+    kwargs = {}
+    for name in names & set(data):
+        hint = hints[name]
+        key = f"{prefix}.{name}" if prefix else name
+        if dataclasses.is_dataclass(hint) or hint is GridSpec:
+            kwargs[name] = _from_dict(hint, data[name], key)
+        elif name == "name" and cls is GaussianADConfig:
+            kwargs[name] = str(data[name])
+        else:
+            kwargs[name] = _parse_value(data[name], hint, key)
+    return cls(**kwargs)

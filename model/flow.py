@@ -1,0 +1,65 @@
+"""Gaussian flow: a 3D displacement per Gaussian and future step, and the future representations.
+
+The flow head predicts, for each Gaussian, per-step displacements bounded by ``flow_max_step``
+(``tanh``) whose cumulative sum is the displacement from now to each future keyframe (current ego
+frame, metres). It is applied to the Gaussians whose most probable class is dynamic
+(``datatools.classes.OCC_DYNAMIC``: vehicles, cyclists, pedestrians); the others stay where they
+are (the scene is static in the world, the ego's own motion is the separate affine transform of
+:mod:`model.future`). Future representation ``r^{T+k}``: the current Gaussians with moved means.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor, nn
+
+from datatools.classes import OCC_DYNAMIC
+from model.gaussians import GaussianSet
+
+__all__ = ["FlowOutput", "FlowHead", "dynamic_mask", "future_representations"]
+
+
+@dataclass(frozen=True)
+class FlowOutput:
+    """Per-Gaussian flow.
+
+    Attributes:
+        displacements: ``(B, N, F, 3)`` metres from now to step ``k + 1``, current ego frame.
+        dynamic: ``(B, N)`` bool, the flow applies (most probable class dynamic).
+    """
+
+    displacements: Tensor
+    dynamic: Tensor
+
+
+def dynamic_mask(gs: GaussianSet) -> Tensor:
+    """``(B, N)`` bool: the Gaussian's most probable class (id = channel + 1) is dynamic."""
+    ids = gs.semantics.argmax(dim=-1) + 1
+    dyn = torch.zeros(17, dtype=torch.bool, device=ids.device)
+    dyn[list(OCC_DYNAMIC)] = True
+    return dyn[ids]
+
+
+class FlowHead(nn.Module):
+    """``(B, N, D)`` Gaussian feature + embedding -> :class:`FlowOutput`."""
+
+    def __init__(self, dim: int, future_steps: int, max_step: float) -> None:
+        super().__init__()
+        self.future_steps, self.max_step = future_steps, max_step
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, future_steps * 3))
+        nn.init.zeros_(self.mlp[-1].bias)
+        nn.init.normal_(self.mlp[-1].weight, std=1e-3)
+
+    def forward(self, gs: GaussianSet, embed: Tensor) -> FlowOutput:
+        b, n, _ = gs.features.shape
+        steps = self.max_step * torch.tanh(self.mlp(gs.features + embed)).reshape(b, n, self.future_steps, 3)
+        return FlowOutput(steps.cumsum(dim=2), dynamic_mask(gs))
+
+
+def future_representations(gs: GaussianSet, flow: FlowOutput) -> tuple[GaussianSet, ...]:
+    """The predicted future Gaussians ``r^{T+1..T+F}`` in the current ego frame."""
+    gate = flow.dynamic.to(gs.means.dtype)[..., None]
+    return tuple(replace(gs, means=gs.means + gate * flow.displacements[:, :, k])
+                 for k in range(flow.displacements.shape[2]))

@@ -1,0 +1,174 @@
+"""GaussianAD: the full model.
+
+Pipeline of :meth:`GaussianAD.forward` (paper Sec. 3.2 / 3.3)::
+
+    images ─ResNet─FPN─▶ multi-level features
+    learnable uniform Gaussians ─[EncoderBlock × num_blocks, TemporalFusion after one]─▶ r^T
+    r^T ─splat─▶ occupancy                      r^T ─SparseNeck─▶ BEV tokens ─▶ agents, map
+    agents × map ─▶ motion                      (r^T, motion, map, command) ─▶ plan w^{T+1..T+F}
+    r^T ─flow─▶ r^{T+1..T+F} (current frame) ─affine(w)─▶ planned future frames (future-scene loss)
+
+``build_model(cfg)`` builds it (and loads backbone weights when ``cfg.model.backbone.pretrained`` names
+a file); ``compute_losses(output, batch, cfg)`` gives the objective (re-exported from
+:mod:`model.losses`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import torch
+from torch import Tensor, nn
+
+from model.batch import Batch
+from model.config import GaussianADConfig
+from model.detection import DetectionHead
+from model.embedding import GaussianEmbed
+from model.encoder import EncoderBlock
+from model.flow import FlowHead, future_representations
+from model.fpn import FPN
+from model.future import to_planned_frames
+from model.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet, uniform_unit_means
+from model.losses import FutureReference, LossOutput, LossTerm, compute_losses
+from model.map_head import MapHead
+from model.motion import MotionHead
+from model.neck import SparseNeck
+from model.occupancy import occupancy_classes, occupancy_log_probs
+from model.output import DecodedBoxes, DecodedMap, ModelOutput
+from model.planning import PlanningHead
+from model.pruning import prune_gaussians
+from model.resnet import ResNet
+from model.splat import splat_gaussians
+from model.temporal import TemporalFrame, TemporalFusion, TemporalState, advance_history
+from model.weights import WeightsReport, load_backbone_weights
+
+__all__ = ["GaussianAD", "build_model", "compute_losses", "ModelOutput", "LossOutput", "LossTerm",
+           "FutureReference", "TemporalState"]
+
+_log = logging.getLogger(__name__)
+
+
+class GaussianAD(nn.Module):
+    """The model; see the module docstring. ``forward(batch, prev_state=None) -> ModelOutput``."""
+
+    def __init__(self, cfg: GaussianADConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        m = cfg.model
+        d = m.embed_dim
+        self.backbone = ResNet(m.backbone)
+        self.fpn = FPN(self.backbone.selected_channels, m.fpn.channels, m.fpn.num_levels)
+        n = m.num_gaussians
+        span = m.scale_max - m.scale_min
+        unit_scale = min(max((m.init_scale - m.scale_min) / span, 1e-3), 1 - 1e-3)
+        self.anchor_means = nn.Parameter(torch.logit(uniform_unit_means(n)))
+        self.anchor_scales = nn.Parameter(torch.full((n, 3), float(torch.logit(torch.tensor(unit_scale)))))
+        self.anchor_rotations = nn.Parameter(torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(n, 1))
+        self.anchor_opacities = nn.Parameter(torch.full((n,), float(torch.logit(torch.tensor(m.init_opacity)))))
+        self.anchor_semantics = nn.Parameter(torch.zeros(n, NUM_SEMANTIC_CLASSES))
+        self.anchor_features = nn.Parameter(torch.zeros(n, d))
+        self.embed = GaussianEmbed(d, m.grid)
+        self.blocks = nn.ModuleList([
+            EncoderBlock(d, m.encoder, m.grid, m.num_cameras, m.fpn.num_levels, m.scale_min, m.scale_max)
+            for _ in range(m.encoder.num_blocks)])
+        self.temporal = TemporalFusion(d, m.grid, m.temporal.voxel_size, m.temporal.history_frames)
+        self.temporal_norm = nn.LayerNorm(d)
+        h = m.heads
+        drop = m.encoder.dropout
+        self.neck = SparseNeck(d, m.grid, h.neck_voxel_size)
+        self.detection = DetectionHead(d, m.grid, h.num_agent_queries, h.decoder_layers, h.num_heads, drop)
+        self.map_head = MapHead(d, m.grid, h.num_map_queries, h.map_points, h.map_range, h.decoder_layers,
+                                h.num_heads, drop)
+        self.motion = MotionHead(d, m.grid, h.num_modes, h.future_steps, h.num_heads, drop)
+        self.planning = PlanningHead(d, m.grid, h.future_steps, h.planning_layers, h.num_heads, drop,
+                                     h.use_ego_history)
+        self.flow = FlowHead(d, h.future_steps, h.flow_max_step)
+
+    def initial_gaussians(self, batch_size: int) -> GaussianSet:
+        """The learnable uniform initial Gaussians, expanded to ``batch_size``."""
+        m = self.cfg.model
+        lo = self.anchor_means.new_tensor(m.grid.range_min)
+        hi = self.anchor_means.new_tensor(m.grid.range_max)
+        means = lo + torch.sigmoid(self.anchor_means) * (hi - lo)
+        scales = m.scale_min + (m.scale_max - m.scale_min) * torch.sigmoid(self.anchor_scales)
+
+        def ex(x: Tensor) -> Tensor:
+            return x[None].expand(batch_size, *x.shape)
+
+        return GaussianSet(ex(means), ex(scales), ex(self.anchor_rotations), ex(torch.sigmoid(self.anchor_opacities)),
+                           ex(self.anchor_semantics), ex(self.anchor_features))
+
+    def encode(self, images: Tensor, img_from_ego: Tensor, history: tuple[TemporalFrame, ...]) -> GaussianSet:
+        """Images ``(B, C, 3, H, W)`` + projections ``(B, C, 4, 4)`` -> the scene Gaussians r^T."""
+        b, c = images.shape[:2]
+        hw = (int(images.shape[-2]), int(images.shape[-1]))
+        feats = self.fpn(self.backbone(images.flatten(0, 1)))
+        gs = self.initial_gaussians(b)
+        for i, block in enumerate(self.blocks):
+            gs = block(gs, self.embed, feats, img_from_ego, hw)
+            if i == self.cfg.model.temporal.after_block:
+                fused = self.temporal(gs.features, gs.means, history)
+                gs = replace(gs, features=self.temporal_norm(gs.features + fused))
+        return gs
+
+    def forward(self, batch: Batch, prev_state: TemporalState | None = None) -> ModelOutput:
+        m = self.cfg.model
+        b = batch.batch_size
+        history = advance_history(prev_state, batch.prev_ego_from_ego, batch.is_first, b)
+        gs = self.encode(batch.images, batch.img_from_ego, history)
+        state = self._next_state(history, gs)
+        if not self.training and m.prune_ratio > 0:
+            gs = prune_gaussians(gs, m.prune_ratio)
+        s = m.splat
+        field = splat_gaussians(gs, m.grid, s.cutoff_sigma, s.max_radius, s.chunk_pairs)
+        occ_lp = occupancy_log_probs(field, s.eps)
+        tokens = self.neck(gs)
+        det = self.detection(tokens)
+        map_out = self.map_head(tokens)
+        motion = self.motion(det, map_out)
+        plan = self.planning(gs, motion.tokens, map_out.features, batch.command, batch.ego_history,
+                             batch.ego_history_mask)
+        flow = self.flow(gs, self.embed(gs))
+        future_current = future_representations(gs, flow)
+        future_planned = to_planned_frames(future_current, plan.waypoints)
+        future_occ = None
+        if not self.training:
+            with torch.no_grad():
+                future_occ = torch.stack([
+                    occupancy_classes(occupancy_log_probs(
+                        splat_gaussians(g, m.grid, s.cutoff_sigma, s.max_radius, s.chunk_pairs), s.eps))
+                    for g in future_current], dim=1)
+        scores, labels = det.scores_labels()
+        mprob = torch.sigmoid(map_out.logits).max(dim=-1)
+        return ModelOutput(
+            gaussians=gs, occ_log_probs=occ_lp, occupancy=occupancy_classes(occ_lp), detection=det, map=map_out,
+            motion=motion, plan=plan, flow=flow,
+            boxes=DecodedBoxes(det.boxes(), det.velocity, scores, labels, motion.absolute,
+                               torch.softmax(motion.mode_logits, dim=-1)),
+            map_elements=DecodedMap(map_out.points, mprob.values, mprob.indices),
+            waypoints=plan.waypoints, future_current=future_current, future_planned=future_planned,
+            future_occupancy=future_occ, state=state, grid=m.grid,
+        )
+
+    def _next_state(self, history: tuple[TemporalFrame, ...], gs: GaussianSet) -> TemporalState:
+        keep = self.cfg.model.temporal.history_frames
+        if keep == 0:
+            return TemporalState(())
+        now = TemporalFrame(gs.means.detach(), gs.features.detach(),
+                            torch.ones(gs.batch_size, dtype=torch.bool, device=gs.means.device))
+        return TemporalState((tuple(history) + (now,))[-keep:])
+
+
+def build_model(cfg: GaussianADConfig) -> GaussianAD:
+    """Build the model; load backbone weights from ``cfg.model.backbone.pretrained`` if set.
+
+    The loading report (missing / unexpected keys) is logged and kept as ``model.backbone_report``.
+    """
+    model = GaussianAD(cfg)
+    model.backbone_report: WeightsReport | None = None
+    if cfg.model.backbone.pretrained:
+        report = load_backbone_weights(model.backbone, cfg.model.backbone.pretrained)
+        model.backbone_report = report
+        _log.warning("backbone weights: %s", report.summary())
+    return model

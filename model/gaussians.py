@@ -1,0 +1,127 @@
+"""The typed set of 3D semantic Gaussians and its covariance convention.
+
+Covariance convention (the one used everywhere in the project):
+
+    Σ = R · S · Sᵀ · Rᵀ,   S = diag(scale_x, scale_y, scale_z),   R = R(rotation)
+
+``scales`` are standard deviations in metres along the Gaussian's local axes, ``rotations`` are unit
+quaternions (w, x, y, z) rotating local axes into the ego frame (column ``a`` of ``R`` is local axis
+``a`` expressed in ego coordinates). The precision is ``Σ⁻¹ = R · S⁻² · Rᵀ``; a point ``p`` has
+density ``exp(-½ (p - μ)ᵀ Σ⁻¹ (p - μ))`` (no normalising constant: opacity sets the amplitude).
+
+Semantics are logits over the 16 semantic occupancy classes (ids 1..16, in that order); the empty
+class is not a Gaussian property, it comes from the density (see :mod:`model.occupancy`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+from model.quaternion import normalize_quaternion, quaternion_multiply, quaternion_to_matrix
+
+__all__ = ["GaussianSet", "NUM_SEMANTIC_CLASSES", "uniform_unit_means"]
+
+NUM_SEMANTIC_CLASSES = 16
+"""Gaussian semantic channels: occupancy ids 1..16 (channel ``c`` is id ``c + 1``)."""
+
+
+@dataclass(frozen=True)
+class GaussianSet:
+    """A batch of Gaussian sets, all in one frame (the current ego frame unless stated otherwise).
+
+    Attributes:
+        means: ``(B, N, 3)`` float, metres.
+        scales: ``(B, N, 3)`` float, standard deviations (m) along the local axes, > 0.
+        rotations: ``(B, N, 4)`` float, unit quaternions (w, x, y, z), local -> frame.
+        opacities: ``(B, N)`` float in (0, 1).
+        semantics: ``(B, N, 16)`` float logits over occupancy ids 1..16.
+        features: ``(B, N, D)`` float, the Gaussian's query feature.
+    """
+
+    means: Tensor
+    scales: Tensor
+    rotations: Tensor
+    opacities: Tensor
+    semantics: Tensor
+    features: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def num(self) -> int:
+        return int(self.means.shape[1])
+
+    def rotation_matrices(self) -> Tensor:
+        """``(B, N, 3, 3)``: local -> frame rotations."""
+        return quaternion_to_matrix(normalize_quaternion(self.rotations))
+
+    def covariances(self) -> Tensor:
+        """``(B, N, 3, 3)`` Σ = R S Sᵀ Rᵀ, m²."""
+        r = self.rotation_matrices()
+        return (r * self.scales.pow(2)[..., None, :]) @ r.transpose(-1, -2)
+
+    def precisions(self) -> Tensor:
+        """``(B, N, 3, 3)`` Σ⁻¹ = R S⁻² Rᵀ, m⁻²."""
+        r = self.rotation_matrices()
+        return (r * self.scales.pow(-2)[..., None, :]) @ r.transpose(-1, -2)
+
+    def semantic_probs(self) -> Tensor:
+        """``(B, N, 16)`` softmax of the semantic logits."""
+        return torch.softmax(self.semantics, dim=-1)
+
+    def transformed(self, target_from_source: Tensor) -> GaussianSet:
+        """The same Gaussians in another frame.
+
+        Args:
+            target_from_source: ``(B, 4, 4)`` rigid transforms (differentiable: gradients reach them).
+        Returns:
+            Means and rotations moved; scales, opacities, semantics, features unchanged.
+        """
+        t = target_from_source.to(self.means.dtype)
+        r = t[:, :3, :3]
+        means = self.means @ r.transpose(-1, -2) + t[:, None, :3, 3]
+        q_t = _matrix_to_quaternion_batch(r)
+        rotations = quaternion_multiply(q_t[:, None, :].expand_as(self.rotations), self.rotations)
+        return replace(self, means=means, rotations=rotations)
+
+    def select(self, index: Tensor) -> GaussianSet:
+        """Gaussians ``index`` ``(B, K)`` int64 of each sample -> a set of K per sample."""
+        def take(x: Tensor) -> Tensor:
+            if x.dim() == 2:
+                return x.gather(1, index)
+            return x.gather(1, index[..., None].expand(-1, -1, x.shape[-1]))
+
+        return GaussianSet(take(self.means), take(self.scales), take(self.rotations), take(self.opacities),
+                           take(self.semantics), take(self.features))
+
+    def detach(self) -> GaussianSet:
+        return GaussianSet(self.means.detach(), self.scales.detach(), self.rotations.detach(),
+                           self.opacities.detach(), self.semantics.detach(), self.features.detach())
+
+
+def _matrix_to_quaternion_batch(r: Tensor) -> Tensor:
+    """Differentiable rotation ``(B, 3, 3)`` -> quaternion ``(B, 4)`` for the rigid transforms we
+    meet (ego motions: mostly yaw). Uses the trace branch where it is well conditioned and falls back
+    to the general method otherwise."""
+    from model.quaternion import matrix_to_quaternion
+
+    trace = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    ok = trace > -0.9
+    if bool(ok.all()):
+        w = 0.5 * torch.sqrt((1 + trace).clamp_min(1e-12))
+        return torch.stack([w, (r[:, 2, 1] - r[:, 1, 2]) / (4 * w), (r[:, 0, 2] - r[:, 2, 0]) / (4 * w),
+                            (r[:, 1, 0] - r[:, 0, 1]) / (4 * w)], dim=-1)
+    return matrix_to_quaternion(r)
+
+
+def uniform_unit_means(num: int, generator: torch.Generator | None = None) -> Tensor:
+    """``(num, 3)`` uniform samples in (0.01, 0.99)³: the initial means in grid-unit coordinates.
+
+    Kept off the faces so the logit parameterisation of the means stays finite.
+    """
+    return 0.01 + 0.98 * torch.rand(num, 3, generator=generator)

@@ -1,0 +1,66 @@
+"""Pooling label grids to a coarser prediction grid (the ``tiny`` model predicts at 1 m).
+
+Rule, per block of ``fx × fy × fz`` label voxels, counting only voxels inside the valid mask and not
+ignore (0):
+
+1. any occupied voxel (ids 1..16 or 255 unknown-class) -> the block is occupied: its class is the most
+   frequent known class among them (ties -> the lower id), or 255 when none has a known class;
+2. otherwise any empty voxel (17) -> empty;
+3. otherwise ignore (0).
+
+"Occupied wins" keeps thin structures (the ground layer, poles) that a plain majority would erase.
+The pooled mask is True where any voxel of the block was valid. A factor of 1 returns the input.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from datatools.supervision import OCC_UNKNOWN
+
+__all__ = ["pool_labels", "pool_factor"]
+
+
+def pool_factor(label_shape: tuple[int, ...], pred_shape: tuple[int, ...]) -> tuple[int, int, int]:
+    """Integer pooling factor per axis, or ValueError when the grids do not tile."""
+    factors = []
+    for lab, pred in zip(label_shape, pred_shape):
+        if pred < 1 or lab % pred:
+            raise ValueError(f"label grid {tuple(label_shape)} is not an integer multiple of the prediction "
+                             f"grid {tuple(pred_shape)}")
+        factors.append(lab // pred)
+    return tuple(factors)  # type: ignore[return-value]
+
+
+def pool_labels(labels: Tensor, valid: Tensor, factor: tuple[int, int, int]) -> tuple[Tensor, Tensor]:
+    """Pool ``(..., X, Y, Z)`` int64 labels and bool valid masks by ``factor``.
+
+    Returns:
+        ``(..., X/fx, Y/fy, Z/fz)`` int64 labels and bool mask, by the module's rule.
+    """
+    if tuple(factor) == (1, 1, 1):
+        return labels, valid
+    fx, fy, fz = factor
+    *lead, x, y, z = labels.shape
+    lab = torch.where(valid, labels, torch.zeros_like(labels))
+    blocks = lab.reshape(*lead, x // fx, fx, y // fy, fy, z // fz, fz)
+    nd = len(lead)
+    perm = list(range(nd)) + [nd, nd + 2, nd + 4, nd + 1, nd + 3, nd + 5]
+    blocks = blocks.permute(*perm).reshape(*lead, x // fx, y // fy, z // fz, fx * fy * fz)
+    best_count = torch.zeros(blocks.shape[:-1], dtype=torch.int64, device=labels.device)
+    best_class = torch.zeros_like(best_count)
+    for c in range(1, 17):
+        count = (blocks == c).sum(-1)
+        better = count > best_count
+        best_class = torch.where(better, torch.full_like(best_class, c), best_class)
+        best_count = torch.maximum(best_count, count)
+    any_unknown = (blocks == OCC_UNKNOWN).any(-1)
+    any_empty = (blocks == 17).any(-1)
+    out = torch.zeros_like(best_class)
+    out = torch.where(any_empty, torch.full_like(out, 17), out)
+    out = torch.where(any_unknown, torch.full_like(out, OCC_UNKNOWN), out)
+    out = torch.where(best_count > 0, best_class, out)
+    vblocks = valid.reshape(*lead, x // fx, fx, y // fy, fy, z // fz, fz).permute(*perm)
+    pooled_valid = vblocks.reshape(*lead, x // fx, y // fy, z // fz, -1).any(-1)
+    return out, pooled_valid

@@ -1,0 +1,79 @@
+"""Planning head: an ego query, conditioned on the driving command, attends to the Gaussians, the
+motion tokens and the map tokens and outputs ``F`` waypoints ``[x, y, yaw]`` in the current ego frame.
+
+The query is a learned embedding plus a command embedding (0 right, 1 left, 2 straight) and, when
+``use_ego_history`` is set, an MLP embedding of the past ego waypoints. Its memory is the concatenation
+of the Gaussian features (with a position embedding of their means), the motion tokens and the map
+tokens, each with a learned type embedding. Positions are cumulative sums of per-step displacements;
+yaw comes from a predicted ``(sin, cos)`` per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from datatools.grid import GridSpec
+from model.decoder import QueryDecoderLayer
+from model.embedding import PointEmbed
+from model.gaussians import GaussianSet
+
+__all__ = ["PlanOutput", "PlanningHead", "NUM_COMMANDS"]
+
+NUM_COMMANDS = 3
+
+
+@dataclass(frozen=True)
+class PlanOutput:
+    """Planned trajectory.
+
+    Attributes:
+        waypoints: ``(B, F, 3)`` ``[x, y, yaw]`` (m, m, rad), current ego frame: the future poses of
+            the ego (LiDAR origin) at 0.5 s steps.
+        feature: ``(B, D)`` the ego token.
+    """
+
+    waypoints: Tensor
+    feature: Tensor
+
+
+class PlanningHead(nn.Module):
+    """(Gaussians, motion tokens, map tokens, command) -> :class:`PlanOutput`."""
+
+    def __init__(self, dim: int, grid: GridSpec, future_steps: int, num_layers: int, heads: int, dropout: float,
+                 use_ego_history: bool) -> None:
+        super().__init__()
+        self.future_steps = future_steps
+        self.ego_query = nn.Parameter(torch.zeros(1, 1, dim))
+        self.command_embed = nn.Embedding(NUM_COMMANDS, dim)
+        self.history = nn.Sequential(nn.Linear(4 * 4, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim)) \
+            if use_ego_history else None
+        self.gauss_pos = PointEmbed(dim, grid)
+        self.type_embed = nn.Embedding(3, dim)
+        self.layers = nn.ModuleList([QueryDecoderLayer(dim, heads, 2, dropout, self_attn=False)
+                                     for _ in range(num_layers)])
+        self.out = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, future_steps * 4))
+
+    def forward(self, gs: GaussianSet, motion_tokens: Tensor, map_tokens: Tensor, command: Tensor,
+                ego_history: Tensor | None = None, ego_history_mask: Tensor | None = None) -> PlanOutput:
+        b = gs.means.shape[0]
+        q = self.ego_query.expand(b, -1, -1) + self.command_embed(command.clamp(0, NUM_COMMANDS - 1))[:, None]
+        if self.history is not None and ego_history is not None:
+            mask = ego_history_mask.to(ego_history.dtype)[..., None] if ego_history_mask is not None \
+                else torch.ones_like(ego_history[..., :1])
+            q = q + self.history(torch.cat([ego_history * mask, mask], dim=-1).reshape(b, -1))[:, None]
+        memory = torch.cat([gs.features, motion_tokens, map_tokens], dim=1)
+        pos = torch.cat([
+            self.gauss_pos(gs.means.detach()) + self.type_embed.weight[0],
+            torch.zeros_like(motion_tokens) + self.type_embed.weight[1],
+            torch.zeros_like(map_tokens) + self.type_embed.weight[2],
+        ], dim=1)
+        zero_pos = torch.zeros_like(q)
+        for layer in self.layers:
+            q = layer(q, zero_pos, memory, pos)
+        raw = self.out(q[:, 0]).reshape(b, self.future_steps, 4)
+        xy = raw[..., :2].cumsum(dim=1)
+        yaw = torch.atan2(raw[..., 2], raw[..., 3] + 1.0)   # +1: a fresh head points straight ahead
+        return PlanOutput(torch.cat([xy, yaw[..., None]], dim=-1), q[:, 0])
