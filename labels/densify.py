@@ -1,0 +1,143 @@
+"""Densification (step 4 of SurroundOcc's generator): normals, Poisson reconstruction, density trim.
+
+Open3D does the heavy lifting. Two facts shape this module:
+
+- Poisson's output depends on its thread count (checked on open3d 0.20: 1 and 2 threads give
+  different vertices for the same input), and it crashes when asked for more threads than there are
+  cores. The thread count is therefore explicit, capped at the core count, and pinned to one by
+  :class:`~labels.config.OccConfig` so labels do not depend on how many workers run.
+- Normal *estimation* is per point and independent of threads; their *orientation* is done here in
+  numpy, towards the sensor that saw each point (a wall seen from both sides gets both sides right,
+  where orienting everything towards one keyframe's sensor cannot).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+import numpy as np
+
+__all__ = ["voxel_downsample", "estimate_normals", "poisson_vertices", "depth_for_cell", "MIN_POISSON_POINTS"]
+
+MIN_POISSON_POINTS = 16
+"""Below this many points Poisson is not attempted; the points themselves are returned."""
+
+
+def _o3d():
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d
+
+
+@contextlib.contextmanager
+def _native_stderr_silenced():
+    """PoissonRecon prints warnings (``getValue assumes leaf node``) straight to file descriptor 2,
+    past open3d's verbosity setting; silence that descriptor for the call."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+def voxel_downsample(points: np.ndarray, cell: float, *attributes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Average points on a cubic grid of ``cell`` metres.
+
+    Args:
+        points: ``(N, 3)`` metres, any frame.
+        cell: cell edge, metres; ``<= 0`` returns the inputs unchanged.
+        attributes: arrays with ``N`` rows; each output row takes the row of the cell's first point
+            (in input order), which keeps the result independent of summation order.
+    Returns:
+        ``(points (M, 3) float32, *attributes (M, ...))``, cells in ascending key order.
+    """
+    if cell <= 0 or len(points) == 0:
+        return (np.asarray(points, np.float32), *attributes)
+    p = np.asarray(points, np.float64)
+    key3 = np.floor(p / cell).astype(np.int64)
+    key3 -= key3.min(axis=0)
+    span = key3.max(axis=0) + 1
+    key = (key3[:, 0] * span[1] + key3[:, 1]) * span[2] + key3[:, 2]
+    _, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
+    mean = np.stack([np.bincount(inverse, weights=p[:, a], minlength=len(first)) for a in range(3)], axis=1)
+    mean /= counts[:, None]
+    return (mean.astype(np.float32), *(np.asarray(a)[first] for a in attributes))
+
+
+def estimate_normals(points: np.ndarray, view_points: np.ndarray, knn: int) -> np.ndarray:
+    """Unit normals from the ``knn`` nearest neighbours, each pointing towards its viewpoint.
+
+    Args:
+        points: ``(N, 3)`` metres.
+        view_points: ``(N, 3)`` or ``(3,)``: where the sensor was, same frame.
+        knn: neighbours per point (SurroundOcc: 20).
+    Returns:
+        ``(N, 3)`` float64 normals with ``dot(n, view - p) >= 0``.
+    """
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(int(knn)))
+    normals = np.asarray(pcd.normals)
+    to_view = np.asarray(view_points, np.float64) - np.asarray(points, np.float64)
+    flip = np.einsum("ij,ij->i", normals, np.broadcast_to(to_view, normals.shape)) < 0
+    normals[flip] *= -1.0
+    return normals
+
+
+def depth_for_cell(points: np.ndarray, cell: float, max_depth: int, scale: float = 1.1) -> int:
+    """Smallest octree depth whose finest cell over ``points``' bounding cube is at most ``cell``.
+
+    Open3D's Poisson fits its octree to the bounding cube of the points grown by ``scale`` (1.1).
+    """
+    if len(points) == 0:
+        return 1
+    extent = float(np.max(np.ptp(np.asarray(points, np.float64), axis=0))) * scale
+    depth = int(np.ceil(np.log2(max(extent / cell, 2.0))))
+    return int(min(max(depth, 1), max_depth))
+
+
+def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, density_quantile: float,
+                     threads: int = 1) -> np.ndarray:
+    """Screened Poisson surface of oriented points; the vertices of its well-supported part.
+
+    Args:
+        points: ``(N, 3)`` metres.
+        normals: ``(N, 3)`` unit normals, oriented.
+        depth: octree depth.
+        density_quantile: vertices with density below this quantile of all vertex densities are
+            dropped (low density = far from any sample: Poisson's closing surfaces).
+        threads: Poisson threads (capped at the core count: more crashes open3d).
+    Returns:
+        ``(V, 3)`` float64 vertices, same frame. Fewer than :data:`MIN_POISSON_POINTS` points are
+        returned as they are.
+    """
+    points = np.asarray(points, np.float64)
+    if len(points) < MIN_POISSON_POINTS:
+        return points.copy()
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    n_threads = int(max(1, min(threads, os.cpu_count() or 1)))
+    with _native_stderr_silenced():
+        mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=int(depth), n_threads=n_threads)
+    vertices = np.asarray(mesh.vertices)
+    densities = np.asarray(densities)
+    if len(vertices) == 0:
+        return points.copy()
+    if density_quantile > 0:
+        vertices = vertices[densities >= np.quantile(densities, density_quantile)]
+    return vertices

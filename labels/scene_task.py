@@ -1,0 +1,327 @@
+"""The unit of work of ``build-occ``: one scene, start to finish, in one process.
+
+:func:`run_scene_task` aggregates the scene, builds every keyframe's surface and semantic
+occupancy, calls the extra label groups (:func:`labels.extras.build_extras`), writes each sample's
+files atomically, and finally writes ``<out>/<scene>/scene.json``, whose presence (with a matching
+build key) marks the scene finished for a re-run. It never raises for bad input: problems are
+returned in the :class:`SceneResult`. The process pool and Ray run this same function.
+
+Degradation rules (what happens to a sample; the problem is always named):
+
+- unreadable scan (missing, truncated, NaN): left out of the aggregation (``skipped_sweep``); the
+  scene's keyframes are built from the other scans, including a keyframe whose own scan it is;
+- missing lidarseg of a keyframe: its static points label voxels "occupied, unknown" (255);
+- a sample whose surface holds no point at all is skipped (no files, flags False);
+- a scene whose records cannot be read, or any unexpected error, skips the scene.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from datatools.errors import DataError
+from datatools.geometry import invert_transform
+from datatools.nuscenes_source import NuScenesSource
+from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
+from labels.aggregate import aggregate_scene
+from labels.atomic_io import remove_stale_temporaries, write_json_atomic, write_npy_atomic, write_npz_atomic
+from labels.config import OccConfig
+from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
+from labels.extras import OCCUPANCY_FLAGS, KeyframeContext, build_extras
+from labels.occupancy import label_keyframe
+from labels.problems import Problem
+from labels.semantics import static_labels
+from labels.surface import surfaces
+
+__all__ = ["SceneTask", "SampleResult", "SceneTiming", "SceneResult", "run_scene_task", "build_key",
+           "failed_result", "register_source", "SCENE_RECORD", "LABELS_FILE", "EXPORTS"]
+
+SCENE_RECORD = "scene.json"
+LABELS_FILE = "labels.npz"
+EXPORTS: tuple[str, ...] = (EXPORT_NAME,)
+
+_SOURCES: dict = {}
+
+
+def _source(dataroot: str, version: str) -> NuScenesSource:
+    """One source per process and dataset (a forked worker inherits its parent's)."""
+    key = (str(Path(dataroot).resolve()), version)
+    if key not in _SOURCES:
+        _SOURCES[key] = NuScenesSource(dataroot, version)
+    return _SOURCES[key]
+
+
+def register_source(src: NuScenesSource) -> None:
+    """Make an already opened source the one this process's tasks use (saves re-reading tables)."""
+    _SOURCES[(str(Path(src.dataroot).resolve()), src.version)] = src
+
+
+@dataclass(frozen=True)
+class SceneTask:
+    """One scene to build.
+
+    Attributes:
+        dataroot, version: the dataset.
+        scene: scene name.
+        out: the label store root.
+        config: the occupancy configuration.
+        exports: extra formats to write (subset of :data:`EXPORTS`).
+        keyframe_limit: build only the first N keyframes (aggregation still reads every scan).
+    """
+
+    dataroot: str
+    version: str
+    scene: str
+    out: str
+    config: OccConfig
+    exports: tuple = ()
+    keyframe_limit: Optional[int] = None
+
+
+def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int]) -> str:
+    """What a finished scene must match to be reused: the config fingerprint, exports and limit."""
+    return f"{config.fingerprint()}|{','.join(sorted(exports))}|{keyframe_limit if keyframe_limit else 'all'}"
+
+
+@dataclass(frozen=True)
+class SampleResult:
+    """What was built for one keyframe.
+
+    Attributes:
+        token: sample token.
+        index: position in the scene.
+        timestamp: microseconds.
+        path: ``labels.npz`` relative to the store root ("" when skipped).
+        flags: every name of ``SUPERVISION_FLAGS`` -> present.
+        reasons: flag -> why it is False.
+        occupied_voxels: voxels that are neither empty (17) nor outside the grid.
+        exports: export name -> file relative to the store root.
+    """
+
+    token: str
+    index: int
+    timestamp: int
+    path: str
+    flags: dict
+    reasons: dict
+    occupied_voxels: int
+    exports: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"token": self.token, "index": self.index, "timestamp": self.timestamp, "path": self.path,
+                "flags": {f: bool(self.flags[f]) for f in SUPERVISION_FLAGS},
+                "reasons": dict(sorted(self.reasons.items())), "occupied_voxels": self.occupied_voxels,
+                "exports": dict(sorted(self.exports.items()))}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SampleResult:
+        return cls(d["token"], d["index"], d["timestamp"], d["path"], dict(d["flags"]), dict(d["reasons"]),
+                   d["occupied_voxels"], dict(d.get("exports", {})))
+
+
+@dataclass(frozen=True)
+class SceneTiming:
+    """Seconds spent per stage of one scene (wall clock, in the worker).
+
+    Attributes:
+        aggregate: reading scans and splitting static / objects.
+        surface: normals, Poisson, placement (default mode: includes the once-per-scene meshing).
+        label: voxelization and semantics (native grid and exports).
+        extras: the extra label groups.
+        write: writing files.
+        total: the whole task.
+    """
+
+    aggregate: float = 0.0
+    surface: float = 0.0
+    label: float = 0.0
+    extras: float = 0.0
+    write: float = 0.0
+    total: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {k: round(getattr(self, k), 3) for k in ("aggregate", "surface", "label", "extras", "write", "total")}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SceneTiming:
+        return cls(**{k: float(v) for k, v in d.items()})
+
+
+@dataclass(frozen=True)
+class SceneResult:
+    """Outcome of one scene.
+
+    Attributes:
+        scene: scene name.
+        token: scene token ("" when the scene could not be read).
+        status: ``done`` (scene record written), ``failed`` (skipped; retried on the next run) or
+            ``reused`` (finished by an earlier run).
+        samples: one :class:`SampleResult` per built or skipped keyframe, in time order.
+        problems: everything that went wrong, each naming file and sample.
+        timing: per-stage seconds.
+        num_scans: scans aggregated, of ``num_scans_total``.
+        peak_rss_mib: the worker process's peak resident memory so far.
+        build_key: see :func:`build_key`.
+    """
+
+    scene: str
+    token: str
+    status: str
+    samples: tuple
+    problems: tuple
+    timing: SceneTiming
+    num_scans: int = 0
+    num_scans_total: int = 0
+    peak_rss_mib: float = 0.0
+    build_key: str = ""
+
+    @property
+    def num_keyframes(self) -> int:
+        return len(self.samples)
+
+    def to_dict(self) -> dict:
+        return {"scene": self.scene, "token": self.token, "status": self.status,
+                "samples": [s.to_dict() for s in self.samples], "problems": [p.to_dict() for p in self.problems],
+                "timing": self.timing.to_dict(), "num_scans": self.num_scans,
+                "num_scans_total": self.num_scans_total, "peak_rss_mib": round(self.peak_rss_mib, 1),
+                "build_key": self.build_key}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SceneResult:
+        return cls(d["scene"], d["token"], d["status"], tuple(SampleResult.from_dict(s) for s in d["samples"]),
+                   tuple(Problem.from_dict(p) for p in d["problems"]), SceneTiming.from_dict(d["timing"]),
+                   d.get("num_scans", 0), d.get("num_scans_total", 0), d.get("peak_rss_mib", 0.0),
+                   d.get("build_key", ""))
+
+    def reused(self) -> SceneResult:
+        """The same result marked as taken over from an earlier run."""
+        return SceneResult(self.scene, self.token, "reused", self.samples, self.problems, self.timing,
+                           self.num_scans, self.num_scans_total, self.peak_rss_mib, self.build_key)
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
+
+
+def _occupancy_flags(semantics: np.ndarray, has_lidarseg: bool) -> tuple[dict, dict]:
+    unknown = int((semantics == OCC_UNKNOWN).sum())
+    flags = {"occupancy": True, "occupancy_semantics": unknown == 0}
+    reasons = {}
+    if unknown:
+        why = "the scene has no lidarseg" if not has_lidarseg else "lidarseg is missing for part of the scene"
+        reasons["occupancy_semantics"] = (f"partial: {unknown} occupied voxels have unknown class (255) because "
+                                          f"{why}; objects carry their box class")
+    return flags, reasons
+
+
+def _skipped_sample(kb, why: str) -> SampleResult:
+    flags = {f: False for f in SUPERVISION_FLAGS}
+    reasons = {f: why for f in SUPERVISION_FLAGS}
+    kf = kb.keyframe
+    return SampleResult(kf.token, kf.index, kf.timestamp, "", flags, reasons, 0)
+
+
+def run_scene_task(task: SceneTask, on_keyframe: Optional[Callable[[], None]] = None) -> SceneResult:
+    """Build, write and record one scene (see the module docstring for the degradation rules).
+
+    Args:
+        task: what to build and where.
+        on_keyframe: called after each keyframe (progress reporting when run in-process).
+    Returns:
+        The :class:`SceneResult`; never raises for bad input or internal errors of this scene.
+    """
+    t_start = time.perf_counter()
+    key = build_key(task.config, task.exports, task.keyframe_limit)
+    scene_dir = Path(task.out) / task.scene
+    remove_stale_temporaries(scene_dir)
+    try:
+        return _run(task, key, scene_dir, t_start, on_keyframe)
+    except DataError as err:
+        problem = Problem.from_error(err, "skipped_scene", err.sample or task.scene)
+    except Exception as exc:  # a bug must not take the other scenes down; it is reported in full
+        tb = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        problem = Problem("internal_error", f"{tb} (at {Path(where.filename).name}:{where.lineno})", None,
+                          task.scene, "skipped_scene")
+    return failed_result(task, problem, time.perf_counter() - t_start)
+
+
+def failed_result(task: SceneTask, problem: Problem, seconds: float = 0.0) -> SceneResult:
+    """The result of a scene that could not be built (nothing recorded: a re-run retries it)."""
+    return SceneResult(task.scene, "", "failed", (), (problem,), SceneTiming(total=seconds),
+                       peak_rss_mib=_peak_rss_mib(), build_key=build_key(task.config, task.exports,
+                                                                         task.keyframe_limit))
+
+
+def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
+         on_keyframe: Optional[Callable[[], None]]) -> SceneResult:
+    config = task.config
+    src = _source(task.dataroot, task.version)
+    scene = src.scene(task.scene)
+    t0 = time.perf_counter()
+    agg = aggregate_scene(src, scene, config)
+    static = static_labels(agg, config)
+    t_aggregate = time.perf_counter() - t0
+    todo = agg.keyframes if not task.keyframe_limit else agg.keyframes[: task.keyframe_limit]
+    problems = list(agg.problems)
+    samples: list[SampleResult] = []
+    t_surface = t_label = t_extras = t_write = 0.0
+    t0 = time.perf_counter()
+    for surface in surfaces(agg, config, todo):
+        t1 = time.perf_counter()
+        t_surface += t1 - t0
+        kb = surface.keyframe
+        kf = kb.keyframe
+        if len(surface.samples) == 0:
+            problems.append(Problem("no_points", "no LiDAR point of the scene falls in this keyframe's range: "
+                                    "no labels", None, kf.token, "skipped_sample"))
+            samples.append(_skipped_sample(kb, "skipped: no LiDAR point in range"))
+            t0 = time.perf_counter()
+            continue
+        semantics = label_keyframe(surface, static, config)
+        exported = {}
+        if EXPORT_NAME in task.exports:
+            lidar_from_ego = invert_transform(kf.ego_from_lidar)
+            exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, config, lidar_from_ego))
+        t2 = time.perf_counter()
+        t_label += t2 - t1
+
+        # ---- extra label groups (visibility, flow, future, trajectory, agents, map) plug in here ----
+        extras = build_extras(KeyframeContext(src, agg, surface, semantics, config))
+        t3 = time.perf_counter()
+        t_extras += t3 - t2
+
+        flags, reasons = _occupancy_flags(semantics, agg.has_lidarseg)
+        flags.update({f: bool(v) for f, v in extras.flags.items() if f not in OCCUPANCY_FLAGS})
+        reasons.update({f: r for f, r in extras.reasons.items() if f not in OCCUPANCY_FLAGS and not flags.get(f)})
+        missing = [f for f in SUPERVISION_FLAGS if f not in flags]
+        if missing:
+            raise RuntimeError(f"supervision flags not set for sample {kf.token}: {missing}")
+        sample_dir = scene_dir / kf.token
+        write_npz_atomic(sample_dir / LABELS_FILE, {"semantics": semantics, **extras.label_arrays})
+        for stem, arrays in extras.files.items():
+            write_npz_atomic(sample_dir / f"{stem}.npz", arrays)
+        export_paths = {}
+        for name, array in exported.items():
+            path = surroundocc_path(task.out, kf.lidar.path)
+            write_npy_atomic(path, array)
+            export_paths[name] = path.relative_to(task.out).as_posix()
+        t_write += time.perf_counter() - t3
+        occupied = int((semantics != 17).sum())
+        samples.append(SampleResult(kf.token, kf.index, kf.timestamp, f"{task.scene}/{kf.token}/{LABELS_FILE}",
+                                    flags, reasons, occupied, export_paths))
+        if on_keyframe is not None:
+            on_keyframe()
+        t0 = time.perf_counter()
+    timing = SceneTiming(t_aggregate, t_surface, t_label, t_extras, t_write, time.perf_counter() - t_start)
+    result = SceneResult(task.scene, scene.token, "done", tuple(samples), tuple(problems), timing,
+                         agg.num_scans, agg.num_scans_total, _peak_rss_mib(), key)
+    write_json_atomic(scene_dir / SCENE_RECORD, result.to_dict())
+    return result
