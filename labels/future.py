@@ -3,11 +3,13 @@ resampled into T's ego frame.
 
 - ``future_ego_from_ego[k-1]`` is ``ego_t_from_ego_{t+k}`` (maps points of the future keyframe's ego
   frame into the current one), from the two keyframes' LiDAR-timestamp ego poses.
-- ``future_semantics[k-1]`` is the occupancy of keyframe ``t+k`` seen from the current ego frame:
-  for every voxel centre of the current grid, the class of the future grid's voxel holding that
-  point (nearest neighbour; the two grids are rotated and shifted against each other, so a voxel
-  can be off by up to half a voxel diagonal). Points that fall outside the future grid are 0
-  (ignore): the future label says nothing there.
+- ``future_semantics[k-1]`` is the occupancy of keyframe ``t+k`` seen from the current ego frame,
+  by nearest neighbour both ways: every current voxel takes the class of the future voxel holding
+  its centre, and every occupied future voxel also marks the (otherwise empty) current voxel
+  holding its centre. The second pass matters because the two grids are rotated against each
+  other: pulling alone samples a rotated grid unevenly and can drop a one-voxel-thin pole or wall
+  entirely. A voxel can be off by up to one voxel. Current voxels whose centre falls outside the
+  future grid are 0 (ignore): the future label says nothing there.
 - A step past the end of the scene, or whose keyframe has no occupancy, is invalid: token ``""``,
   validity 0, an identity pose (so batched transforms stay finite) and an all-0 (ignore) grid.
 """
@@ -19,7 +21,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from datatools.classes import OCC_NOISE
+from datatools.classes import OCC_EMPTY, OCC_NOISE
 from datatools.geometry import invert_transform
 from datatools.grid import GridSpec
 from datatools.records import Keyframe
@@ -55,15 +57,16 @@ class FutureLabels:
 
 
 def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, grid: GridSpec) -> np.ndarray:
-    """Resample an occupancy grid into another frame by nearest neighbour on voxel centres.
+    """Resample an occupancy grid into another frame by nearest neighbour, pulled and pushed.
 
     Args:
-        semantics: ``grid.shape`` uint8, in the *source* frame.
+        semantics: ``grid.shape`` uint8, in the *source* frame (17 empty).
         source_from_target: ``(4, 4)`` maps target-frame points into the source frame.
         grid: the grid of both frames.
     Returns:
-        ``grid.shape`` uint8 in the *target* frame; 0 (ignore) where the target voxel centre falls
-        outside the source grid.
+        ``grid.shape`` uint8 in the *target* frame: each voxel the class of the source voxel holding
+        its centre (0, ignore, outside the source grid); then each occupied source voxel's class in
+        the target voxel holding its centre where that one came out empty or ignored.
     """
     shape = grid.shape
     lo, vs = np.asarray(grid.range_min), np.asarray(grid.voxel_size)
@@ -71,7 +74,7 @@ def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, gr
     r, t = source_from_target[:3, :3], source_from_target[:3, 3]
     flat = np.zeros(shape, np.int64)
     ok = np.ones(shape, bool)
-    stride = (shape[1] * shape[2], shape[2], 1)
+    stride = np.array([shape[1] * shape[2], shape[2], 1])
     for a in range(3):
         # The affine map is separable over the grid's axes: sum three broadcast 1D terms instead of
         # transforming every voxel centre (a third of the memory traffic).
@@ -80,9 +83,20 @@ def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, gr
         idx = np.floor(coord / vs[a]).astype(np.int64)
         ok &= (idx >= 0) & (idx < shape[a])
         flat += idx * stride[a]
+    src = np.asarray(semantics).reshape(-1)
     out = np.full(shape, OCC_NOISE, np.uint8)
-    out[ok] = np.asarray(semantics).reshape(-1)[flat[ok]]
-    return out
+    out[ok] = src[flat[ok]]
+    out = out.reshape(-1)
+    occupied = np.flatnonzero(src != OCC_EMPTY)
+    if len(occupied):
+        q = grid.index_to_center(np.stack(np.unravel_index(occupied, shape), axis=1))
+        target_from_source = invert_transform(source_from_target)
+        idx = grid.points_to_index(q @ target_from_source[:3, :3].T + target_from_source[:3, 3])
+        inside = grid.valid_index(idx)
+        dest = idx[inside] @ stride
+        free = np.isin(out[dest], (OCC_EMPTY, OCC_NOISE))
+        out[dest[free]] = src[occupied[inside][free]]
+    return out.reshape(shape)
 
 
 def future_labels(keyframes: Sequence[Keyframe], index: int, semantics: Sequence[Optional[np.ndarray]],

@@ -10,10 +10,12 @@ Definitions (the current keyframe's ego frame: x forward, y left, z up; keyframe
   History is stored oldest first (``t-4, t-3, t-2, t-1``).
 - **Velocity and acceleration** ``(3,)`` in m/s and m/s^2, current ego frame, of the ego origin,
   relative to the ground. From the CAN bus ``<scene>_pose.json`` message nearest the keyframe
-  (within 0.1 s) when the dataroot has the CAN bus expansion; otherwise from the ego poses of every
-  LiDAR scan of the scene within 1.25 s of the keyframe, by a least-squares quadratic in time (its
-  derivatives at the keyframe; 20 Hz sweeps give about 50 poses, keyframes alone 3 to 5). With fewer
-  than 3 poses the acceleration, with fewer than 2 also the velocity, is NaN.
+  (within 0.1 s) when the dataroot has the CAN bus expansion; otherwise from the ego poses of the
+  scene's LiDAR scans near the keyframe, by a least-squares quadratic in time (its derivatives at
+  the keyframe): the scans within 0.3 s when there are at least 5 (20 Hz sweeps: 13), else those
+  within 1.25 s (keyframes only, 0.5 s apart: 3 to 5). A short window follows changes of speed and
+  curvature; the long one is all that keyframe-only data allows. With fewer than 3 poses the
+  acceleration, with fewer than 2 also the velocity, is NaN.
 - **Command** (ST-P3 / UniAD / VAD): ``0`` right, ``1`` left, ``2`` straight, from the lateral
   displacement ``dy`` of the LiDAR between now and the 3 s waypoint (``y_6 - y_lidar_now`` in ego
   axes): ``dy >= 2`` left, ``dy <= -2`` right, else straight. When the 3 s waypoint is invalid the
@@ -42,7 +44,8 @@ COMMAND_RIGHT, COMMAND_LEFT, COMMAND_STRAIGHT = 0, 1, 2
 FUTURE_WAYPOINTS = 6
 HISTORY_WAYPOINTS = 4
 _COMMAND_THRESHOLD = 2.0  # metres of lateral displacement at 3 s
-_POSE_WINDOW = 1.25  # seconds either side of the keyframe for the quadratic fit (keyframes: 0.5 s +- jitter)
+_POSE_WINDOWS = (0.3, 1.25)  # seconds either side of the keyframe for the quadratic fit
+_MIN_POSES_SHORT = 5  # poses the short window needs (20 Hz sweeps give 13)
 _CAN_MAX_GAP = 0.1  # seconds between the keyframe and the nearest CAN pose message
 
 
@@ -132,7 +135,7 @@ def driving_command(future: np.ndarray, valid: np.ndarray, lidar_y_now: float = 
 
 
 def ego_motion_from_poses(timestamps_us: np.ndarray, global_from_ego: np.ndarray, t_us: int,
-                          ego_from_global: np.ndarray, window: float = _POSE_WINDOW) -> EgoMotion:
+                          ego_from_global: np.ndarray, window: float | None = None) -> EgoMotion:
     """Velocity and acceleration at ``t_us`` from timed ego poses (quadratic least squares).
 
     Args:
@@ -140,9 +143,13 @@ def ego_motion_from_poses(timestamps_us: np.ndarray, global_from_ego: np.ndarray
         global_from_ego: ``(S, 4, 4)`` poses.
         t_us: the keyframe time.
         ego_from_global: ``(4, 4)`` the keyframe's inverse pose (the output frame).
-        window: seconds either side of ``t_us`` to fit over.
+        window: seconds either side of ``t_us`` to fit over; None picks 0.3 s when that holds at
+            least 5 poses, else 1.25 s (module docstring).
     """
     tau = (np.asarray(timestamps_us, np.int64) - int(t_us)) / 1e6
+    if window is None:
+        short, long = _POSE_WINDOWS
+        window = short if int((np.abs(tau) <= short + 1e-6).sum()) >= _MIN_POSES_SHORT else long
     near = np.abs(tau) <= window + 1e-6
     tau = tau[near]
     tau, first = np.unique(tau, return_index=True)

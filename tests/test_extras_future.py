@@ -91,3 +91,16 @@ def test_resampling_is_exact_for_whole_voxel_shifts_and_ignores_what_falls_outsi
     turn = make_transform(yaw_to_matrix(np.pi / 2), [0.0, 0.0, 0.0])
     out = resample_semantics(sem, invert_transform(turn), GRID)
     np.testing.assert_array_equal(out, np.rot90(sem, k=1, axes=(0, 1)))
+
+
+def test_a_one_voxel_pole_survives_resampling_into_a_rotated_frame():
+    sem = np.full(GRID.shape, 17, np.uint8)
+    sem[:, :, 3] = 11
+    poles = [(47, 52), (60, 33), (20, 70), (55, 55)]
+    for i, j in poles:
+        sem[i, j, 4:10] = 16  # one voxel wide, 3 m tall
+    for yaw in np.linspace(0.1, 1.4, 8):
+        future_from_current = invert_transform(make_transform(yaw_to_matrix(yaw), [1.3, -0.7, 0.0]))
+        out = resample_semantics(sem, future_from_current, GRID)
+        assert (out == 16).sum() >= 6 * len(poles), yaw  # no pole lost to aliasing
+        assert ((out == 11).sum(axis=2) <= 2).all()  # the road stays a thin layer
