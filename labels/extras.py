@@ -50,12 +50,15 @@ from labels.vectormap import MapIndex, VectorMapConfig, vector_map
 from labels.visibility import CameraView, VisibilityConfig, camera_visibility, lidar_visibility
 
 __all__ = ["ExtrasConfig", "ExtrasTiming", "KeyframeExtras", "SceneExtras", "OCCUPANCY_FLAGS", "EXTRA_FLAGS",
-           "map_index"]
+           "EXTRA_FILES", "map_index", "extras_config"]
 
 OCCUPANCY_FLAGS: tuple[str, ...] = ("occupancy", "occupancy_semantics")
 """The flags the occupancy builder itself sets; this module owns all the others."""
 
 EXTRA_FLAGS: tuple[str, ...] = tuple(f for f in SUPERVISION_FLAGS if f not in OCCUPANCY_FLAGS)
+
+EXTRA_FILES: tuple[str, ...] = ("future", "trajectory", "agents", "map")
+"""Stems of the files this module may add beside ``labels.npz`` (``<stem>.npz``)."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,13 @@ class KeyframeExtras:
     reasons: dict = field(default_factory=dict)
     problems: tuple = ()
     timing: ExtrasTiming = field(default_factory=ExtrasTiming)
+
+
+def extras_config(occ) -> ExtrasConfig:
+    """The extras configuration that matches an occupancy configuration (``labels.config.OccConfig``):
+    the same ego cube, and flow collecting object voxels within the same enlarged boxes."""
+    return ExtrasConfig(flow=FlowConfig(box_scale=float(occ.box_scale)),
+                        ego_half_extent=tuple(float(v) for v in occ.ego_half_extent))
 
 
 _MAP_INDEXES: dict = {}
@@ -297,23 +307,3 @@ class SceneExtras:
                           "next annotation or a velocity)")
         return flow, ""
 
-
-# ------------------------------------------------------------------------------------------------
-# Per-keyframe entry point the scene task called before it held every grid of the scene; kept so
-# that it keeps working until it moves to SceneExtras. It builds nothing: every flag False.
-@dataclass(frozen=True)
-class KeyframeContext:
-    """One keyframe as the scene task's per-keyframe loop sees it (see :func:`build_extras`)."""
-
-    source: object
-    aggregate: object
-    surface: object
-    semantics: np.ndarray
-    config: object
-
-
-def build_extras(context: KeyframeContext) -> KeyframeExtras:
-    """Every extra flag False ("not built"): the groups need the whole scene, see :class:`SceneExtras`."""
-    del context
-    return KeyframeExtras(flags={f: False for f in EXTRA_FLAGS},
-                          reasons={f: "not built by this version of build-occ" for f in EXTRA_FLAGS})

@@ -10,10 +10,12 @@ Definition (keyframe ego frame, metres per 0.5 s, relative to the ground):
   keyframe is not 0.5 s away. An instance without an annotation at the next keyframe falls back to
   its annotated velocity: ``centre + (vx, vy, 0) * h``, yaw unchanged. With neither, the object's
   motion is unknown.
-- A voxel belongs to a box when it is occupied, its centre lies in the box grown by ``margin`` on
-  every side (the occupancy pipeline places object points up to half a voxel outside the box's
-  faces), and its class is not a static surface (11 driveable surface ... 16 vegetation), so the
-  road under a car does not move with it. The first box (in annotation order) wins on overlap.
+- A voxel belongs to a box when it is occupied, its centre lies in the box scaled by
+  ``box_scale`` (the occupancy pipeline keeps an object's points within its box enlarged by the
+  same factor) and then grown by ``margin`` on every side (a voxel holding such a point has its
+  centre up to half a voxel farther out), and its class is not a static surface (11 driveable
+  surface ... 16 vegetation), so the road under a car does not move with it. The first box (in
+  annotation order) wins on overlap.
 - ``flow(x) = P_{t+h} P_t^{-1} x - x`` for such a voxel's centre ``x``: the rigid motion of the box,
   so a turning car's corners move differently from its centre. Every other voxel has flow 0.
   Voxels of a box whose motion is unknown are NaN ("do not supervise").
@@ -46,10 +48,13 @@ class FlowConfig:
 
     Attributes:
         horizon: seconds of motion the flow spans (0.5 s: one keyframe interval).
-        margin: metres added to every side of a box when collecting its voxels.
+        box_scale: factor on box sizes when collecting a box's voxels (the build passes the
+            occupancy pipeline's own object enlargement).
+        margin: metres then added to every side.
     """
 
     horizon: float = 0.5
+    box_scale: float = 1.0
     margin: float = 0.25
 
 
@@ -136,7 +141,7 @@ def occupancy_flow(semantics: np.ndarray, grid: GridSpec, boxes: Boxes3D, motion
         cand = np.flatnonzero(movable.reshape(-1))
         idx = np.stack(np.unravel_index(cand, grid.shape), axis=1)
         centres = grid.index_to_center(idx)
-        which = points_in_boxes(centres, boxes.center, boxes.size + 2 * config.margin, boxes.yaw)
+        which = points_in_boxes(centres, boxes.center, boxes.size * config.box_scale + 2 * config.margin, boxes.yaw)
         inside = which >= 0
         cand, centres, which = cand[inside], centres[inside], which[inside]
         owner[cand] = which
