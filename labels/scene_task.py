@@ -1,7 +1,7 @@
 """The unit of work of ``build-occ``: one scene, start to finish, in one process.
 
 :func:`run_scene_task` aggregates the scene, builds every keyframe's surface and semantic
-occupancy, calls the extra label groups (:func:`labels.extras.build_extras`), writes each sample's
+occupancy, calls the extra label groups (:class:`labels.extras.SceneExtras`), writes each sample's
 files atomically, and finally writes ``<out>/<scene>/scene.json``, whose presence (with a matching
 build key) marks the scene finished for a re-run. It never raises for bad input: problems are
 returned in the :class:`SceneResult`. The process pool and Ray run this same function.
@@ -34,7 +34,7 @@ from labels.aggregate import aggregate_scene
 from labels.atomic_io import remove_stale_temporaries, write_json_atomic, write_npy_atomic, write_npz_atomic
 from labels.config import OccConfig
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
-from labels.extras import OCCUPANCY_FLAGS, KeyframeContext, build_extras
+from labels.extras import EXTRA_FILES, OCCUPANCY_FLAGS, SceneExtras, extras_config
 from labels.occupancy import label_keyframe
 from labels.problems import Problem
 from labels.semantics import static_labels
@@ -272,6 +272,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
     todo = agg.keyframes if not task.keyframe_limit else agg.keyframes[: task.keyframe_limit]
     problems = list(agg.problems)
     samples: list[SampleResult] = []
+    built: list = []  # (keyframe, semantics, exports) of every keyframe with labels, in time order
     t_surface = t_label = t_extras = t_write = 0.0
     t0 = time.perf_counter()
     for surface in surfaces(agg, config, todo):
@@ -293,10 +294,28 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         t2 = time.perf_counter()
         t_label += t2 - t1
 
-        # ---- extra label groups (visibility, flow, future, trajectory, agents, map) plug in here ----
-        extras = build_extras(KeyframeContext(src, agg, surface, semantics, config))
+        built.append((kf, semantics, exported))
+        if on_keyframe is not None:
+            on_keyframe()
+        t0 = time.perf_counter()
+
+    # ---- extra label groups (visibility, flow, future, trajectory, agents, map): labels.extras ----
+    # Future occupancy needs the grids of the keyframes that follow, so the groups run once every
+    # keyframe of the scene has its occupancy; then each sample's files are written.
+    t2 = time.perf_counter()
+    grids = {kf.token: semantics for kf, semantics, _ in built}
+    scene_kfs = [kb.keyframe for kb in agg.keyframes]
+    scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
+                               extras_config(config))
+    problems.extend(scene_extras.problems)
+    t_extras += time.perf_counter() - t2
+    for kf, semantics, exported in built:
+        t2 = time.perf_counter()
+        extras = scene_extras.keyframe(kf.index)
+        problems.extend(extras.problems)
         t3 = time.perf_counter()
         t_extras += t3 - t2
+        # ---- end of the extra label groups' part; below, the sample is written as before ----
 
         flags, reasons = _occupancy_flags(semantics, agg.has_lidarseg)
         flags.update({f: bool(v) for f, v in extras.flags.items() if f not in OCCUPANCY_FLAGS})
@@ -308,6 +327,9 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         write_npz_atomic(sample_dir / LABELS_FILE, {"semantics": semantics, **extras.label_arrays})
         for stem, arrays in extras.files.items():
             write_npz_atomic(sample_dir / f"{stem}.npz", arrays)
+        for stem in EXTRA_FILES:  # a group not built this time leaves no file from an earlier run
+            if stem not in extras.files:
+                (sample_dir / f"{stem}.npz").unlink(missing_ok=True)
         export_paths = {}
         for name, array in exported.items():
             path = surroundocc_path(task.out, kf.lidar.path)
@@ -317,9 +339,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         occupied = int((semantics != 17).sum())
         samples.append(SampleResult(kf.token, kf.index, kf.timestamp, f"{task.scene}/{kf.token}/{LABELS_FILE}",
                                     flags, reasons, occupied, export_paths))
-        if on_keyframe is not None:
-            on_keyframe()
-        t0 = time.perf_counter()
+    samples.sort(key=lambda s: s.index)
     timing = SceneTiming(t_aggregate, t_surface, t_label, t_extras, t_write, time.perf_counter() - t_start)
     result = SceneResult(task.scene, scene.token, "done", tuple(samples), tuple(problems), timing,
                          agg.num_scans, agg.num_scans_total, _peak_rss_mib(), key)
