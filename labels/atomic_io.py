@@ -42,7 +42,11 @@ def write_bytes_atomic(path: Path | str, data: bytes) -> None:
 def npy_bytes(array: np.ndarray) -> bytes:
     """The ``.npy`` encoding of ``array`` (no pickle: object arrays are refused)."""
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(array), allow_pickle=False)
+    # np.ascontiguousarray would turn a 0-d array (e.g. a scalar label) into shape (1,)
+    array = np.asarray(array)
+    if not array.flags.c_contiguous:
+        array = np.ascontiguousarray(array)
+    np.lib.format.write_array(buf, array, allow_pickle=False)
     return buf.getvalue()
 
 
