@@ -49,7 +49,20 @@ def _scan_grid(src, kf) -> np.ndarray:
     return sem
 
 
-def test_real_sequence_flags_and_reasons(realdata_dir):
+def _written(extras, folder):
+    """The extras as the build writes them (atomic deterministic npz) and reads them back."""
+    from labels.atomic_io import write_npz_atomic
+    from labels.extras import KeyframeExtras
+
+    files = {}
+    for stem, arrays in {"labels": extras.label_arrays, **extras.files}.items():
+        write_npz_atomic(folder / f"{stem}.npz", arrays)
+        with np.load(folder / f"{stem}.npz", allow_pickle=False) as z:
+            files[stem] = {k: z[k] for k in z.files}
+    return KeyframeExtras(files.pop("labels"), files, extras.flags, extras.reasons)
+
+
+def test_real_sequence_flags_and_reasons(realdata_dir, tmp_path):
     src = NuScenesSource(realdata_dir / "nuscenes-sequence", "v1.0-mini")
     kfs = src.keyframes(src.scenes()[0])
     sems = [_scan_grid(src, k) for k in kfs]
@@ -65,6 +78,7 @@ def test_real_sequence_flags_and_reasons(realdata_dir):
     assert set(first.label_arrays) == {"mask_lidar", "flow"}  # no made-up camera mask
     assert set(first.files) == {"future", "trajectory", "agents"}  # no map file
     _check_schema(first)
+    _check_schema(_written(first, tmp_path))  # what lands on disk conforms too (e.g. the 0-d command)
     assert first.files["future"]["future_valid"].tolist() == [1, 1, 1, 1, 0, 1]
     last = se.keyframe(len(kfs) - 1)
     for flag in ("future_occupancy", "planning", "motion"):
