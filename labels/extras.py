@@ -145,12 +145,13 @@ def map_index(src: NuScenesSource, location: str) -> MapIndex:
     """
     key = (str(src.dataroot), location)
     if key not in _MAP_INDEXES:
-        api = src.map_api(location)
         try:
-            _MAP_INDEXES[key] = MapIndex(api)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DataError(f"map expansion is malformed: {exc!r}", src.map_expansion_path(location),
-                            kind="bad_map") from None
+            _MAP_INDEXES[key] = MapIndex(src.map_api(location))
+        except DataError:
+            raise
+        except Exception as exc:  # the devkit raises bare Exception / AssertionError / JSON errors
+            raise DataError(f"map expansion cannot be read: {type(exc).__name__}: {exc}",
+                            src.map_expansion_path(location), kind="bad_map") from None
     return _MAP_INDEXES[key]
 
 

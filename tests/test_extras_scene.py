@@ -268,3 +268,21 @@ def test_synthetic_map_dividers_and_crossings_come_back_where_the_generator_put_
                 if inside.length > 2.0:
                     probe = inside.interpolate(0.5, normalized=True)
                     assert min(LineString(p).distance(probe) for p in mine) < tol
+
+
+@pytest.mark.parametrize("content", ["{not json", '{"version": "1.0"}', '{"version": "1.3", "canvas_edge": [1, 1]}'])
+def test_an_unreadable_map_expansion_clears_the_map_flag_and_the_rest_is_built(realdata_dir, tmp_path, content):
+    import shutil
+
+    root = tmp_path / "dataroot"
+    shutil.copytree(realdata_dir / "nuscenes-keyframe", root)
+    (root / "maps" / "expansion").mkdir(parents=True)
+    (root / "maps" / "expansion" / "singapore-onenorth.json").write_text(content)
+    src = NuScenesSource(root, "v1.0-mini")
+    kfs = src.keyframes(src.scenes()[0])
+    se = SceneExtras(src, kfs, [_scan_grid(src, kfs[0])], DEFAULT_GRID)
+    ex = se.keyframe(0)
+    assert not ex.flags["map"] and ex.reasons["map"].startswith("map expansion unreadable")
+    assert "map" not in ex.files
+    assert [p.kind for p in se.problems] == ["bad_map"] and se.problems[0].action == "degraded"
+    assert ex.flags["mask_lidar"] and ex.flags["mask_camera"] and ex.flags["detection"]
