@@ -7,7 +7,13 @@ import numpy as np
 from datatools.classes import OCC_COLORS, OCC_EMPTY
 from datatools.grid import DEFAULT_GRID
 from datatools.viz.bev_view import BevView
-from datatools.viz.future import flow_colors, render_flow, render_future_sequence, render_visibility
+from datatools.viz.future import (
+    STATIC_COLOR,
+    flow_colors,
+    render_flow,
+    render_future_sequence,
+    render_visibility,
+)
 from datatools.viz.legend import TITLE_HEIGHT
 
 _COMPACT = BevView.for_grid(DEFAULT_GRID, 2, margin=(34, 6, 8, 30))   # the small panels: 442 x 436
@@ -79,4 +85,4 @@ def test_flow_colour_wheel_and_picture():
     u, v = view.to_pixel(np.array([[22.0, 0.5]]))[0]
     np.testing.assert_array_equal(img[TITLE_HEIGHT + int(v), int(u)], [255, 0, 0])
     u, v = view.to_pixel(np.array([[-20.0, 20.0]]))[0]          # static road: dark grey
-    np.testing.assert_array_equal(img[TITLE_HEIGHT + int(v), int(u)], [55, 55, 60])
+    np.testing.assert_array_equal(img[TITLE_HEIGHT + int(v), int(u)], STATIC_COLOR)

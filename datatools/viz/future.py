@@ -20,7 +20,10 @@ from datatools.viz.legend import grid as grid_layout
 from datatools.viz.legend import hstack, legend_panel, put_text, titled
 from datatools.viz.palette import BACKGROUND, EMPTY_COLOR, FOREGROUND, occupancy_legend_entries
 
-__all__ = ["render_future_sequence", "render_visibility", "render_flow", "flow_colors"]
+__all__ = ["STATIC_COLOR", "render_future_sequence", "render_visibility", "render_flow", "flow_colors"]
+
+STATIC_COLOR = (88, 88, 96)
+"""Flow picture: occupied columns that do not move."""
 
 _COMPACT = (34, 6, 8, 30)  # margins of the small panels
 
@@ -114,17 +117,21 @@ def render_visibility(semantics: Optional[np.ndarray], mask_lidar: Optional[np.n
     return titled(grid_layout(panels, 4), title or "visibility masks, BEV (x forward up, y left left, metres)")
 
 
-def flow_colors(flow_xy: np.ndarray, max_speed: float) -> np.ndarray:
+def flow_colors(flow_xy: np.ndarray, max_speed: float, min_brightness: float = 0.0) -> np.ndarray:
     """Colour-code 2D motion: hue = direction in the ego frame, brightness = speed (``max_speed`` = full).
 
     Args:
         flow_xy: ``(..., 2)`` metres per step, ego frame.
+        min_brightness: brightness of the slowest non-zero motion (0..1), so that slow movers stay
+            visible next to fast ones.
     Returns:
         ``(..., 3)`` uint8 RGB; zero motion is black.
     """
     f = np.asarray(flow_xy, np.float64)
     angle = np.degrees(np.arctan2(f[..., 1], f[..., 0])) % 360.0
-    mag = np.clip(np.hypot(f[..., 0], f[..., 1]) / max(max_speed, 1e-6), 0, 1)
+    speed = np.hypot(f[..., 0], f[..., 1])
+    mag = np.clip(speed / max(max_speed, 1e-6), 0, 1)
+    mag = np.where(speed > 0, min_brightness + (1 - min_brightness) * mag, 0.0)
     hsv = np.stack([angle / 2, np.full_like(angle, 255), mag * 255], axis=-1).astype(np.uint8)
     shape = hsv.shape
     rgb = cv2.cvtColor(hsv.reshape(-1, 1, 3), cv2.COLOR_HSV2RGB)
@@ -136,7 +143,8 @@ def render_flow(semantics: Optional[np.ndarray], flow: np.ndarray, grid: GridSpe
     """The per-voxel flow field from above.
 
     Each column shows the motion of its fastest occupied voxel, colour-coded by :func:`flow_colors`
-    (inset wheel), with white arrows every ``arrow_every`` voxels showing the motion in one second.
+    (inset wheel), with white arrows every ``arrow_every`` voxels showing the motion in one second;
+    static occupied columns are grey (:data:`STATIC_COLOR`).
 
     Args:
         semantics: ``(X, Y, Z)`` occupancy (voxels that are empty here are ignored), or None.
@@ -155,11 +163,11 @@ def render_flow(semantics: Optional[np.ndarray], flow: np.ndarray, grid: GridSpe
     max_speed = float(max(col_speed.max(), 1e-3))
     view = BevView.for_grid(grid, pixels_per_voxel)
     img = view.canvas()
-    rgb = flow_colors(col_flow, max_speed)
+    rgb = flow_colors(col_flow, max_speed, min_brightness=0.4)
     if semantics is not None:
-        # Static occupied columns in dark grey, so the moving things stand out against the scene.
+        # Static occupied columns in grey, so the moving things stand out against the scene.
         occupied = (semantics != OCC_EMPTY).any(axis=2)
-        rgb[(col_speed == 0) & occupied] = (55, 55, 60)
+        rgb[(col_speed == 0) & occupied] = STATIC_COLOR
         rgb[(col_speed == 0) & ~occupied] = EMPTY_COLOR
     else:
         rgb[col_speed == 0] = EMPTY_COLOR
@@ -172,6 +180,7 @@ def render_flow(semantics: Optional[np.ndarray], flow: np.ndarray, grid: GridSpe
     for a, b in zip(view.to_pixel(centres), view.to_pixel(ends)):
         cv2.arrowedLine(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), FOREGROUND, 1,
                         cv2.LINE_AA, tipLength=0.3)
+    view.clear_margins(img)
     view.draw_axes(img)
     _wheel_inset(img, view, max_speed / step_seconds)
     return titled(img, title or f"flow (ego frame): hue = direction, brightness = speed; arrows = motion in 1 s; "
