@@ -67,7 +67,7 @@ from model.temporal import TemporalFrame, TemporalState
 from model.train_config import TrainConfig, train_config_from_dict
 
 __all__ = ["TrainRun", "TrainSummary", "TrainingDiverged", "train", "build_optimizer", "resolve_resume",
-           "parameter_checksum", "LOSS_TERMS", "RESUMABLE_CHANGES"]
+           "stream_config", "parameter_checksum", "LOSS_TERMS", "RESUMABLE_CHANGES"]
 
 LOSS_TERMS: tuple[str, ...] = (
     "occupancy", "occupancy_lovasz", "detection_cls", "detection_box", "map_cls", "map_points", "motion",
@@ -143,6 +143,20 @@ def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
               {"params": backbone, "base_lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"}]
     groups = [g for g in groups if g["params"]]
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay)
+
+
+def stream_config(run: TrainRun, rank: int, world_size: int, step: int, micro_batches: int,
+                  cuda: bool = False) -> StreamConfig:
+    """The data stream a rank of ``run`` reads from optimizer step ``step`` (``micro_batches`` consumed)."""
+    cfg = run.train
+    return StreamConfig(
+        urls=run.data.urls, batch_size=cfg.batch_size, num_workers=cfg.num_workers,
+        image_size=tuple(run.model.model.image_size), grid=run.data.grid or run.model.model.label_grid,
+        shuffle_buffer=cfg.shuffle_buffer, scene_sequential=cfg.scene_sequential, augment=cfg.augment,
+        aug_scale=cfg.aug_scale, aug_flip=cfg.aug_flip, seed=cfg.seed,
+        reseed=step if cfg.resume_data == "reseed" else 0,
+        skip_batches=micro_batches if cfg.resume_data == "exact" else 0,
+        rank=rank, world_size=world_size, pin_memory=cfg.pin_memory and cuda)
 
 
 def _schedule(cfg: TrainConfig) -> CosineSchedule:
@@ -225,13 +239,34 @@ def train(run: TrainRun) -> TrainSummary:
         TrainingDiverged: too many non-finite steps.
         DataError: bad shards, or a checkpoint that does not match the run.
     """
+    ctx = init_distributed(run.train.device)
+    with _determinism(run.train.deterministic, ctx.device):
+        return _train(run, ctx)
+
+
+@contextlib.contextmanager
+def _determinism(enabled: bool, device: torch.device):
+    """Deterministic kernels (and one CPU thread) for the duration of a run; restored afterwards."""
+    if not enabled:
+        yield
+        return
+    threads, was = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    if device.type == "cpu":
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(was)
+        torch.set_num_threads(threads)
+
+
+def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
     cfg = run.train
-    ctx = init_distributed(cfg.device)
     out = Path(run.out)
     ckpt_dir = out / "checkpoints"
     if ctx.is_main:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
-
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     model = build_model(run.model).to(ctx.device)
@@ -259,14 +294,7 @@ def train(run: TrainRun) -> TrainSummary:
 
     ddp_model = wrap_ddp(model, ctx, cfg.find_unused_parameters)
     ddp_model.train()
-    stream = StreamConfig(
-        urls=run.data.urls, batch_size=cfg.batch_size, num_workers=cfg.num_workers,
-        image_size=tuple(run.model.model.image_size), grid=run.data.grid or run.model.model.label_grid,
-        shuffle_buffer=cfg.shuffle_buffer, scene_sequential=cfg.scene_sequential, augment=cfg.augment,
-        aug_scale=cfg.aug_scale, aug_flip=cfg.aug_flip, seed=cfg.seed,
-        reseed=step if cfg.resume_data == "reseed" else 0,
-        skip_batches=micro_batches if cfg.resume_data == "exact" else 0,
-        rank=ctx.rank, world_size=ctx.world_size, pin_memory=cfg.pin_memory and ctx.device.type == "cuda")
+    stream = stream_config(run, ctx.rank, ctx.world_size, step, micro_batches, ctx.device.type == "cuda")
     batches: Iterator[Batch] = build_loader(stream)
 
     config_doc = {"model": config_to_dict(run.model), "train": cfg.to_dict(), "data": run.data.to_dict()}

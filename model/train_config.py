@@ -56,6 +56,9 @@ class TrainConfig:
         find_unused_parameters: DDP's flag; not needed because the loop makes every parameter take
             part in every step (see :mod:`model.distributed`).
         tensorboard: write TensorBoard event files beside ``metrics.jsonl``.
+        deterministic: bitwise reproducible steps (so a resumed run's losses equal an uninterrupted
+            run's exactly): ``torch.use_deterministic_algorithms`` and, on CPU, one intra-op thread,
+            because threaded sparse scatter-adds sum in varying order. Slower; off by default.
     """
 
     steps: int = 1000
@@ -87,6 +90,7 @@ class TrainConfig:
     device: str = "auto"
     find_unused_parameters: bool = False
     tensorboard: bool = True
+    deterministic: bool = False
 
     def __post_init__(self) -> None:
         problems = []

@@ -6,7 +6,7 @@ real shards written by ``shards.build``. Labels are simple but consistent: occup
 layer plus every box's voxels, futures and trajectories come from the annotations and ego poses.
 
 The label store is the documented layout (``L/manifest.json`` + per-sample ``.npz`` files); the
-grid is small (40 m x 40 m x 8 m at 0.5 m) so that a CPU trains on it in seconds.
+grid is small (40 m x 40 m x 8 m at 1 m) so that a CPU trains on it in seconds.
 """
 
 from __future__ import annotations
@@ -24,19 +24,20 @@ from datatools.geometry import invert_transform, matrix_to_yaw
 from datatools.grid import GridSpec
 from datatools.supervision import SUPERVISION_FLAGS
 
-GRID = GridSpec((-20.0, -20.0, -4.0), (20.0, 20.0, 4.0), (0.5, 0.5, 0.5))
-"""Label grid of the test shards: (80, 80, 16)."""
+GRID = GridSpec((-20.0, -20.0, -4.0), (20.0, 20.0, 4.0), (1.0, 1.0, 1.0))
+"""Label grid of the test shards: (40, 40, 8), 1 m voxels."""
 MODEL_GRID_OVERRIDES = {
     "model.label_grid.range_min": "-20,-20,-4", "model.label_grid.range_max": "20,20,4",
-    "model.label_grid.voxel_size": "0.5,0.5,0.5",
-    "model.grid.range_min": "-20,-20,-4", "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "1,1,1",
+    "model.label_grid.voxel_size": "1,1,1",
+    "model.grid.range_min": "-20,-20,-4", "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "2,2,2",
 }
-"""``tiny`` model overrides that match :data:`GRID` (prediction on a 1 m grid)."""
+"""``tiny`` model overrides that match :data:`GRID` (prediction on a 2 m grid)."""
 MICRO_OVERRIDES = {
     "model.image_size": "64,112", "model.num_gaussians": "256", "model.splat.max_radius": "2",
     "model.embed_dim": "32", "model.fpn.channels": "32", "model.backbone.width": "16",
     "model.heads.num_agent_queries": "16", "model.heads.num_map_queries": "8",
     "model.label_grid.range_min": "-20,-20,-4", "model.label_grid.range_max": "20,20,4",
+    "model.label_grid.voxel_size": "1,1,1",
     "model.grid.range_min": "-20,-20,-4", "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "2,2,2",
     "model.heads.neck_voxel_size": "2", "model.encoder.self_voxel_size": "2",
 }
@@ -52,7 +53,7 @@ TRAJ_ONLY = ("planning",)
 
 
 def _occupancy(boxes: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """Ground layer (driveable surface) plus each box's voxels, ego frame, (80, 80, 16) uint8."""
+    """Ground layer (driveable surface) plus each box's voxels, ego frame, ``GRID.shape`` uint8."""
     sem = np.full(GRID.shape, 17, np.uint8)
     ground = GRID.points_to_index(np.array([[0.0, 0.0, -0.25]]))[0, 2]
     sem[:, :, ground] = 11

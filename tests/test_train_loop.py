@@ -1,0 +1,148 @@
+"""The training loop on real synthetic shards with a shrunken ``tiny`` model (CPU).
+
+One module-level run (8 steps, mixed supervision) serves several checks: the loss goes down, every
+loss term is applied to exactly the samples that have its labels, nothing is NaN, checkpoints hold
+what they should, and resuming from the step-4 checkpoint reproduces steps 5..8.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import train_data
+
+from model.checkpoint import load_checkpoint
+from model.config import build_config
+from model.gaussianad import build_model, compute_losses
+from model.loader import StreamConfig, build_loader, resolve_data_source
+from model.train import LOSS_TERMS, TrainingDiverged, TrainRun, build_optimizer, stream_config, train
+from model.train_config import build_train_config
+
+STEPS = 8
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory) -> Path:
+    return train_data.build_shards(tmp_path_factory.getbasetemp() / "train_shards", flags_of=train_data.mixed_flags)
+
+
+def _run(shard_dir: Path, out: Path, resume=None, **train_over) -> TrainRun:
+    over = {"steps": STEPS, "batch_size": 2, "lr": 3e-3, "warmup_steps": 0, "log_every": 1, "checkpoint_every": 4,
+            "num_workers": 1, "shuffle_buffer": 8, "augment": False, "seed": 1, "deterministic": True}
+    over.update(train_over)
+    return TrainRun(out=out, model=build_config("tiny", train_data.MICRO_OVERRIDES), train=build_train_config(over),
+                    data=resolve_data_source(manifest=str(shard_dir / "manifest.json")), resume=resume, progress=False)
+
+
+def _records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def first_run(shard_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    run = _run(shard_dir, out)
+    summary = train(run)
+    return run, summary
+
+
+def _fixed_batch(shard_dir: Path, cfg) -> object:
+    """Two samples with every label (the first two of flag pattern 'all'), no augmentation."""
+    stream = StreamConfig(urls=tuple(train_data.shard_paths(shard_dir)), batch_size=4, num_workers=0,
+                          image_size=tuple(cfg.model.image_size), grid=train_data.GRID, shuffle_buffer=0,
+                          augment=False)
+    return next(build_loader(stream))
+
+
+@pytest.mark.slow
+def test_training_lowers_the_loss_on_a_fixed_batch(shard_dir, first_run):
+    run, summary = first_run
+    assert summary.steps == STEPS and summary.nonfinite_skips == 0
+    batch = _fixed_batch(shard_dir, run.model)
+    torch.manual_seed(run.train.seed)
+    before = build_model(run.model)  # the run's initial weights (same seed, same construction)
+    after = build_model(run.model)
+    after.load_state_dict(load_checkpoint(summary.checkpoint).model)
+    with torch.no_grad():
+        l0 = compute_losses(before.train()(batch), batch, run.model)
+        l1 = compute_losses(after.train()(batch), batch, run.model)
+    assert float(l1.total) < 0.95 * float(l0.total), (float(l0.total), float(l1.total))
+    for name in ("occupancy", "detection_cls", "detection_box", "map_cls", "planning", "future_occupancy"):
+        assert float(getattr(l1, name).value) < float(getattr(l0, name).value), name
+
+
+@pytest.mark.slow
+def test_each_loss_is_applied_to_the_samples_that_have_its_labels(first_run):
+    run, _ = first_run
+    records = _records(run.out)
+    assert [r["step"] for r in records] == list(range(1, STEPS + 1))
+    stream = itertools.islice(build_loader(stream_config(run, 0, 1, 0, 0)), STEPS)
+    for rec, batch in zip(records, stream):
+        sup = batch.supervision
+        assert math.isfinite(rec["loss"])
+        assert rec["samples/occupancy"] == int(sup.occupancy.sum())
+        assert rec["samples/detection_cls"] == int(sup.detection.sum())
+        assert rec["samples/map_cls"] == int(sup.map.sum())
+        planning = int((sup.planning & batch.ego_future_mask.any(1)).sum())
+        assert rec["samples/planning"] == planning
+        assert rec["samples/future_occupancy"] <= int(sup.future_occupancy.sum())
+        for name in LOSS_TERMS:  # a term is logged exactly when some sample used it
+            assert (rec[f"loss/{name}"] is None) == (rec[f"samples/{name}"] == 0)
+    # The mixture really is mixed: some steps had no occupancy sample, some no boxes.
+    assert any(r["samples/occupancy"] == 0 for r in records) or any(r["samples/detection_cls"] == 0 for r in records)
+    assert sum(r["samples/occupancy"] for r in records) < 2 * STEPS
+
+
+@pytest.mark.slow
+def test_checkpoints_hold_the_run_and_resuming_reproduces_the_losses(shard_dir, first_run, tmp_path):
+    run, _ = first_run
+    ck = load_checkpoint(run.out / "checkpoints" / "step-00000004.pt")
+    assert ck.step == 4 and ck.micro_batches == 4 and ck.schema_version == 1
+    assert ck.config["train"]["lr"] == 3e-3 and ck.config["model"]["model"]["num_gaussians"] == 256
+    assert "+" in ck.code_version and ck.optimizer["param_groups"][0]["base_lr"] == 3e-3
+    resumed = train(_run(shard_dir, tmp_path, resume=ck.path))
+    assert resumed.first_step == 4 and resumed.steps == STEPS
+    a = {r["step"]: r for r in _records(run.out)}
+    b = {r["step"]: r for r in _records(tmp_path)}
+    assert sorted(b) == [5, 6, 7, 8]
+    for s in b:
+        assert b[s]["loss"] == a[s]["loss"], s
+        assert b[s]["lr"] == a[s]["lr"]
+        for name in LOSS_TERMS:
+            assert b[s][f"samples/{name}"] == a[s][f"samples/{name}"]
+    final_a = load_checkpoint(run.out / "checkpoints" / f"step-{STEPS:08d}.pt").model
+    final_b = load_checkpoint(tmp_path / "checkpoints" / f"step-{STEPS:08d}.pt").model
+    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
+
+
+@pytest.mark.slow
+def test_non_finite_steps_are_skipped_counted_and_stop_the_run(shard_dir, tmp_path):
+    run = _run(shard_dir, tmp_path, steps=3, max_nonfinite=5, checkpoint_every=10)
+    run = TrainRun(out=run.out, model=build_config("tiny", {**train_data.MICRO_OVERRIDES, "loss.occ_weight": "inf"}),
+                   train=run.train, data=run.data, progress=False)
+    summary = train(run)
+    records = _records(tmp_path)
+    batches = list(itertools.islice(build_loader(stream_config(run, 0, 1, 0, 0)), 3))
+    expected = list(itertools.accumulate(int(bool(b.supervision.occupancy.any())) for b in batches))
+    assert [r["nonfinite_skips"] for r in records] == expected
+    assert summary.nonfinite_skips == expected[-1] >= 1
+    strict = TrainRun(out=tmp_path / "strict", model=run.model, train=build_train_config(
+        {**run.train.to_dict(), "max_nonfinite": 0}), data=run.data, progress=False)
+    with pytest.raises(TrainingDiverged, match="non-finite"):
+        train(strict)
+
+
+def test_backbone_learns_ten_times_slower_and_weight_decay_is_set():
+    cfg = build_config("tiny", train_data.MICRO_OVERRIDES)
+    model = build_model(cfg)
+    opt = build_optimizer(model, build_train_config({"lr": 1e-3}))
+    groups = {g["name"]: g for g in opt.param_groups}
+    assert groups["backbone"]["base_lr"] == pytest.approx(1e-4) and groups["model"]["base_lr"] == 1e-3
+    assert all(g["weight_decay"] == 0.01 for g in opt.param_groups)
+    n_backbone = sum(p.numel() for p in model.backbone.parameters() if p.requires_grad)
+    assert sum(p.numel() for p in groups["backbone"]["params"]) == n_backbone
