@@ -168,16 +168,21 @@ class DataSource:
         schema_version: their sample layout.
         grid: their label grid (from the manifest; None when no manifest was found).
         description: what the user gave (a pattern or a manifest path), for logs and checkpoints.
+        source_dataroot, source_version: the dataroot the shards were made from, as the manifest
+            records it ("" without a manifest).
     """
 
     urls: tuple[str, ...]
     schema_version: int
     grid: Optional[GridSpec]
     description: str
+    source_dataroot: str = ""
+    source_version: str = ""
 
     def to_dict(self) -> dict:
         return {"urls": list(self.urls), "schema_version": self.schema_version,
-                "grid": self.grid.to_dict() if self.grid is not None else None, "description": self.description}
+                "grid": self.grid.to_dict() if self.grid is not None else None, "description": self.description,
+                "source_dataroot": self.source_dataroot, "source_version": self.source_version}
 
 
 def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = None,
@@ -204,19 +209,25 @@ def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = 
     else:
         urls = tuple(wds.shardlists.expand_urls(shards))
         desc = shards
-        beside = Path(urls[0]).parent / MANIFEST_JSON if urls and "://" not in urls[0] else None
+        _check_exist(urls, desc)
+        beside = Path(urls[0]).parent / MANIFEST_JSON if "://" not in urls[0] else None
         man = ShardManifest.load(beside) if beside is not None and beside.is_file() else None
         version = man.schema_version if man is not None else _first_schema_version(urls)
         grid = man.grid if man is not None else None
+    _check_exist(urls, desc)
+    if version not in SUPPORTED_SCHEMA_VERSIONS:
+        raise DataError(f"shards have schema version {version}, this code reads {SUPPORTED_SCHEMA_VERSIONS}", desc,
+                        kind="unknown_schema")
+    source = man.source if man is not None else None
+    return DataSource(urls, int(version), grid, desc, source.dataroot if source else "", source.version if source else "")
+
+
+def _check_exist(urls: Sequence[str], desc: str) -> None:
     if not urls:
         raise DataError("no shards to read", desc, kind="missing_shards")
     for u in urls:
         if "://" not in u and not u.startswith("pipe:") and not Path(u).is_file():
             raise DataError("shard file does not exist", u, kind="missing_shards")
-    if version not in SUPPORTED_SCHEMA_VERSIONS:
-        raise DataError(f"shards have schema version {version}, this code reads {SUPPORTED_SCHEMA_VERSIONS}", desc,
-                        kind="unknown_schema")
-    return DataSource(urls, int(version), grid, desc)
 
 
 def _first_schema_version(urls: Sequence[str]) -> int:

@@ -112,3 +112,11 @@ def test_samples_without_a_valid_future_are_left_out_of_that_horizon():
     res = acc.result()
     assert res.num_samples == {"1s": 2, "2s": 2, "3s": 1}
     assert res.l2_at_time["1s"] == pytest.approx(2.0) and res.l2_at_time["3s"] == pytest.approx(1.0)
+
+
+def test_samples_without_agent_futures_count_for_l2_only():
+    acc = PlanningAccumulator()
+    acc.add(_straight(1.0), _straight(0.0), np.ones(6, bool), None)
+    res = acc.result()
+    assert res.l2_at_time["3s"] == pytest.approx(1.0)
+    assert res.num_collision_samples == {"1s": 0, "2s": 0, "3s": 0} and np.isnan(res.collision_at_time["1s"])

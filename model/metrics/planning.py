@@ -23,6 +23,7 @@ that the published numbers stay comparable. All coordinates are metres in the ke
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -172,6 +173,7 @@ class PlanningResult:
         l2_prefix_mean / l2_at_time: metres.
         collision_prefix_mean / collision_at_time: fractions in ``[0, 1]`` (tables show percent).
         num_samples: samples counted at each horizon (those whose first 2N GT waypoints are valid).
+        num_collision_samples: of those, the ones with agent futures (collision needs them).
         gt_collision_steps: waypoints excluded because the GT trajectory itself collides.
     """
 
@@ -180,12 +182,14 @@ class PlanningResult:
     collision_prefix_mean: dict[str, float]
     collision_at_time: dict[str, float]
     num_samples: dict[str, int]
+    num_collision_samples: dict[str, int]
     gt_collision_steps: int
 
     def to_dict(self) -> dict:
         return {"l2": {"prefix_mean": self.l2_prefix_mean, "at_time": self.l2_at_time},
                 "collision_rate": {"prefix_mean": self.collision_prefix_mean, "at_time": self.collision_at_time},
-                "num_samples": self.num_samples, "gt_collision_steps": self.gt_collision_steps}
+                "num_samples": self.num_samples, "num_collision_samples": self.num_collision_samples,
+                "gt_collision_steps": self.gt_collision_steps}
 
 
 @dataclass
@@ -197,30 +201,34 @@ class PlanningAccumulator:
     _col: dict = field(default_factory=lambda: {h: {"prefix_mean": [], "at_time": []} for h in HORIZONS_S})
     _gt_collision_steps: int = 0
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, gt_mask: np.ndarray, obstacles: np.ndarray) -> None:
+    def add(self, pred: np.ndarray, gt: np.ndarray, gt_mask: np.ndarray, obstacles: Optional[np.ndarray]) -> None:
         """Add one sample.
 
         Args:
             pred: ``(T, 2+)`` planned waypoints (x, y, ...), metres, ego frame, 0.5 s apart (T >= 6).
             gt: ``(T, 2+)`` ground-truth waypoints, same frame.
             gt_mask: ``(T,)`` bool validity of the GT waypoints.
-            obstacles: ``(T, X, Y)`` bool, see :func:`future_obstacles`.
+            obstacles: ``(T, X, Y)`` bool, see :func:`future_obstacles`; None when the sample has no
+                agent futures (it then counts for L2 only).
         """
         pred = np.asarray(pred, np.float64)[:, :2]
         gt = np.asarray(gt, np.float64)[:, :2]
         gt_mask = np.asarray(gt_mask, bool)
         dist = np.linalg.norm(pred - gt, axis=1)
-        gt_col = ego_collisions(gt, obstacles, self.bev)
-        pred_col = ego_collisions(pred, obstacles, self.bev) & ~gt_col
-        self._gt_collision_steps += int((gt_col & gt_mask).sum())
+        pred_col = None
+        if obstacles is not None:
+            gt_col = ego_collisions(gt, obstacles, self.bev)
+            pred_col = ego_collisions(pred, obstacles, self.bev) & ~gt_col
+            self._gt_collision_steps += int((gt_col & gt_mask).sum())
         for h in HORIZONS_S:
             n = 2 * h
             if len(gt_mask) < n or not gt_mask[:n].all():
                 continue
             self._l2[h]["prefix_mean"].append(dist[:n].mean())
             self._l2[h]["at_time"].append(dist[n - 1])
-            self._col[h]["prefix_mean"].append(pred_col[:n].mean())
-            self._col[h]["at_time"].append(float(pred_col[n - 1]))
+            if pred_col is not None:
+                self._col[h]["prefix_mean"].append(pred_col[:n].mean())
+                self._col[h]["at_time"].append(float(pred_col[n - 1]))
 
     def result(self) -> PlanningResult:
         """The metrics over every sample added so far (NaN where no sample was valid)."""
@@ -235,4 +243,5 @@ class PlanningAccumulator:
             collision_prefix_mean=table(self._col, "prefix_mean"),
             collision_at_time=table(self._col, "at_time"),
             num_samples={f"{h}s": len(self._l2[h]["at_time"]) for h in HORIZONS_S},
+            num_collision_samples={f"{h}s": len(self._col[h]["at_time"]) for h in HORIZONS_S},
             gt_collision_steps=self._gt_collision_steps)

@@ -1,0 +1,57 @@
+"""`gaussianad-eval`: evaluate a checkpoint on shards; write a metrics JSON and print a table.
+
+    gaussianad-eval --checkpoint RUN/checkpoints/step-00002000.pt --manifest S/manifest.json --split val \\
+        --out RUN/eval.json [--dataroot D]
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+
+
+@app.command()
+def eval_command(
+    checkpoint: Path = typer.Option(..., help="a training checkpoint"),
+    shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern"),
+    manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
+    split: Optional[str] = typer.Option(None, help="with --manifest: the split to evaluate (default every split)"),
+    out: Path = typer.Option(..., help="metrics JSON to write"),
+    dataroot: Optional[Path] = typer.Option(None, help="nuScenes-format dataroot: detection through the devkit's GT"),
+    version: Optional[str] = typer.Option(None, help="dataroot version (default: the manifest's source version)"),
+    device: str = typer.Option("auto", help="auto, cpu or cuda"),
+    max_samples: Optional[int] = typer.Option(None, help="evaluate only the first N samples"),
+    progress: bool = typer.Option(True, help="show a progress bar"),
+) -> None:
+    """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
+    from datatools.errors import DataError
+    from model.evaluate import EvalConfig, evaluate, format_table, write_report
+    from model.loader import resolve_data_source
+
+    if not checkpoint.is_file():
+        raise typer.BadParameter(f"checkpoint {checkpoint} does not exist")
+    if dataroot is not None and not dataroot.is_dir():
+        raise typer.BadParameter(f"dataroot {dataroot} is not a folder")
+    if device not in ("auto", "cpu", "cuda"):
+        raise typer.BadParameter("device must be auto, cpu or cuda")
+    try:
+        data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+        report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device, max_samples, progress))
+    except DataError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    write_report(report, out)
+    typer.echo(format_table(report))
+    typer.echo(f"metrics written to {out}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

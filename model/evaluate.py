@@ -1,0 +1,290 @@
+"""Evaluation of a checkpoint on shards: the paper's metrics, as a JSON report and a printed table.
+
+For every sample, in shard order (scenes in time order; the temporal state is carried within a
+scene when the run trained scene-sequentially), the model runs in eval mode with the deterministic
+image transform, and each metric takes the samples that have its labels:
+
+- planning L2 / collision (``planning``; collision also needs ``motion``): :mod:`model.metrics.planning`;
+- occupancy mIoU / IoU (``occupancy``), over all voxels and inside ``mask_camera`` (samples with
+  ``mask_camera``): :mod:`model.metrics.occupancy`;
+- 4D forecasting (``future_occupancy``) from the future Gaussians moved by their predicted flow:
+  :mod:`model.metrics.forecasting`;
+- detection mAP / NDS (``detection``) through the devkit: against the dataroot's annotations when a
+  dataroot is given, else against the shards' boxes (no bike-rack filter): :mod:`model.metrics.detection`;
+- map AP (``map``): :mod:`model.metrics.map_ap`.
+
+Predictions on a coarser grid than the labels are compared at the label resolution (each predicted
+voxel covers its block of label voxels), so numbers are comparable across model grids.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from datatools.errors import DataError
+from model.batch import Batch
+from model.checkpoint import load_checkpoint
+from model.config import GaussianADConfig, config_from_dict
+from model.gaussianad import build_model
+from model.label_pool import pool_factor
+from model.loader import DataSource, collate, prepare_sample
+from model.metrics.detection import (
+    DetectionPrediction,
+    DetectionResult,
+    evaluate_detection_from_arrays,
+    evaluate_detection_with_dataroot,
+)
+from model.metrics.forecasting import ForecastAccumulator
+from model.metrics.map_ap import MapAPAccumulator
+from model.metrics.occupancy import OccupancyAccumulator
+from model.metrics.planning import BevGrid, PlanningAccumulator, future_obstacles
+from model.temporal import TemporalState
+from shards.reader import open_shards
+
+__all__ = ["EvalConfig", "EvalReport", "evaluate", "format_table", "upsample_labels", "write_report"]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate.
+
+    Attributes:
+        checkpoint: a training checkpoint (its recorded config rebuilds the model).
+        data: the shards.
+        dataroot, version: the nuScenes-format dataroot for the devkit's detection GT (optional;
+            ``version`` defaults to the manifest's source version).
+        device: ``auto``, ``cpu`` or ``cuda``.
+        max_samples: stop after this many samples (None: all).
+        progress: show a progress bar.
+    """
+
+    checkpoint: Path
+    data: DataSource
+    dataroot: Optional[Path] = None
+    version: Optional[str] = None
+    device: str = "auto"
+    max_samples: Optional[int] = None
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class EvalReport:
+    """Every metric (see the ``to_dict`` methods of each result for the field meanings).
+
+    Attributes:
+        checkpoint, step: what was evaluated.
+        num_samples: samples run through the model.
+        planning, occupancy_all, occupancy_camera, forecasting, map: the results (None when no
+            sample had the labels).
+        detection: the devkit's mAP / NDS (None when no sample had boxes).
+        counts: samples that had each metric's labels.
+    """
+
+    checkpoint: str
+    step: int
+    num_samples: int
+    planning: Optional[Any]
+    occupancy_all: Optional[Any]
+    occupancy_camera: Optional[Any]
+    forecasting: Optional[Any]
+    detection: Optional[DetectionResult]
+    map: Optional[Any]
+    counts: dict[str, int]
+
+    def to_dict(self) -> dict:
+        def d(x):
+            return None if x is None else x.to_dict()
+
+        return _clean({"checkpoint": self.checkpoint, "step": self.step, "num_samples": self.num_samples,
+                       "counts": self.counts, "planning": d(self.planning),
+                       "occupancy": {"all": d(self.occupancy_all), "camera_mask": d(self.occupancy_camera)},
+                       "forecasting": d(self.forecasting), "detection": d(self.detection), "map": d(self.map)})
+
+
+def _clean(x: Any) -> Any:
+    """NaN -> None, so the report is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def upsample_labels(pred: np.ndarray, label_shape: tuple[int, int, int]) -> np.ndarray:
+    """Predicted ids on a coarse grid ``(..., X', Y', Z')`` -> the label grid ``(..., X, Y, Z)`` by block repeat."""
+    f = pool_factor(tuple(label_shape), tuple(pred.shape[-3:]))
+    out = pred
+    for axis, k in zip((-3, -2, -1), f):
+        if k > 1:
+            out = np.repeat(out, k, axis=axis)
+    return out
+
+
+def _device(pref: str) -> torch.device:
+    if pref == "cpu" or (pref == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    return torch.device("cuda")
+
+
+def _version(cfg: EvalConfig) -> str:
+    if cfg.version:
+        return cfg.version
+    if cfg.data.source_version:
+        return cfg.data.source_version
+    found = sorted(p.name for p in Path(cfg.dataroot).iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+    if len(found) != 1:
+        raise DataError(f"cannot tell the dataroot's version (found {found}); pass --version", cfg.dataroot,
+                        kind="missing_version")
+    return found[0]
+
+
+def evaluate(cfg: EvalConfig) -> EvalReport:
+    """Run the checkpoint over the shards and compute every metric.
+
+    Raises:
+        DataError: bad checkpoint or shards, or shards whose grid differs from the model's label grid.
+    """
+    ck = load_checkpoint(cfg.checkpoint)
+    model_cfg: GaussianADConfig = config_from_dict(ck.config["model"])
+    sequential = bool(ck.config.get("train", {}).get("scene_sequential", False))
+    device = _device(cfg.device)
+    model = build_model(model_cfg).to(device)
+    model.load_state_dict(ck.model)
+    model.eval()
+    label_grid = model_cfg.model.label_grid
+    if cfg.data.grid is not None and cfg.data.grid != label_grid:
+        raise DataError(f"shards' grid {cfg.data.grid.shape} differs from the model's label grid {label_grid.shape}",
+                        cfg.data.description, kind="grid_mismatch")
+    image_size = tuple(model_cfg.model.image_size)
+
+    planning, occ_all, occ_cam = PlanningAccumulator(bev=BevGrid.from_grid(label_grid)), OccupancyAccumulator(), \
+        OccupancyAccumulator()
+    forecast, map_acc = ForecastAccumulator(), MapAPAccumulator()
+    det_pred: dict[str, DetectionPrediction] = {}
+    det_gt: dict[str, DetectionPrediction] = {}
+    det_pts: dict[str, np.ndarray] = {}
+    counts = dict.fromkeys(("planning", "collision", "occupancy", "camera_mask", "future_occupancy", "detection",
+                            "map"), 0)
+    state: Optional[TemporalState] = None
+    n = 0
+    bar = tqdm(desc="eval", unit="sample", disable=not cfg.progress)
+    with torch.no_grad():
+        for sample in open_shards(list(cfg.data.urls)):
+            if cfg.max_samples is not None and n >= cfg.max_samples:
+                break
+            ts = prepare_sample(sample, image_size, None, sequential=sequential, grid=label_grid)
+            batch: Batch = collate([ts]).to(device)
+            out = model(batch, state if sequential else None)
+            state = out.state
+            sup = sample.supervision
+            token = sample.meta.token
+            n += 1
+            bar.update(1)
+
+            if sup.planning:
+                counts["planning"] += 1
+                obstacles = None
+                if sup.motion and sample.agents is not None:
+                    counts["collision"] += 1
+                    ag = sample.agents
+                    obstacles = future_obstacles(ag.boxes, ag.det_label, ag.future, ag.future_valid.astype(bool),
+                                                 planning.bev)
+                planning.add(out.waypoints[0].cpu().numpy(), ts.ego_future, ts.ego_future_mask, obstacles)
+            if sup.occupancy:
+                counts["occupancy"] += 1
+                pred = upsample_labels(out.occupancy[0].cpu().numpy(), label_grid.shape)
+                occ_all.add(pred, ts.occ_semantics)
+                if sup.mask_camera:
+                    counts["camera_mask"] += 1
+                    occ_cam.add(pred, ts.occ_semantics, ts.mask_camera)
+            if sup.future_occupancy and out.future_occupancy is not None:
+                counts["future_occupancy"] += 1
+                fut = upsample_labels(out.future_occupancy[0].cpu().numpy(), label_grid.shape)
+                forecast.add(fut, ts.future_semantics, ts.future_valid)
+            if sup.detection:
+                counts["detection"] += 1
+                b = out.boxes
+                det_pred[token] = DetectionPrediction(b.boxes[0].cpu().numpy(), b.velocity[0].cpu().numpy(),
+                                                      b.labels[0].cpu().numpy(), b.scores[0].cpu().numpy())
+                ag = sample.agents
+                det_gt[token] = DetectionPrediction(ag.boxes, np.nan_to_num(ag.velocity), ag.det_label,
+                                                    np.ones(len(ag.det_label)))
+                det_pts[token] = ag.num_lidar_pts
+            if sup.map and sample.map is not None:
+                counts["map"] += 1
+                m = out.map_elements
+                map_acc.add(m.polylines[0].cpu().numpy(), m.labels[0].cpu().numpy(), m.scores[0].cpu().numpy(),
+                            sample.map.polylines, sample.map.labels)
+    bar.close()
+    if n == 0:
+        raise DataError("no sample to evaluate", cfg.data.description, kind="missing_shards")
+    detection = None
+    if det_pred:
+        if cfg.dataroot is not None:
+            # The devkit prints and draws progress bars while it loads; keep the report clean.
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                detection = evaluate_detection_with_dataroot(det_pred, cfg.dataroot, _version(cfg))
+        else:
+            detection = evaluate_detection_from_arrays(det_pred, det_gt, det_pts)
+    return EvalReport(
+        checkpoint=str(cfg.checkpoint), step=ck.step, num_samples=n,
+        planning=planning.result() if counts["planning"] else None,
+        occupancy_all=occ_all.result() if counts["occupancy"] else None,
+        occupancy_camera=occ_cam.result() if counts["camera_mask"] else None,
+        forecasting=forecast.result() if counts["future_occupancy"] else None,
+        detection=detection, map=map_acc.result() if counts["map"] else None, counts=counts)
+
+
+def write_report(report: EvalReport, path: Path) -> None:
+    """Write the report as strict JSON (NaN as null), atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(report.to_dict(), indent=1, allow_nan=False))
+    tmp.replace(path)
+
+
+def _f(x: Optional[float], scale: float = 1.0, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+def format_table(report: EvalReport) -> str:
+    """A plain-text table of the headline numbers (percent for rates, IoUs and APs; metres for L2)."""
+    lines = [f"checkpoint {report.checkpoint} (step {report.step}), {report.num_samples} samples"]
+    p = report.planning
+    if p is not None:
+        lines.append(f"{'planning':<28}{'1s':>8}{'2s':>8}{'3s':>8}{'avg':>8}")
+        for label, table, scale in (("L2 (m) prefix_mean", p.l2_prefix_mean, 1.0),
+                                    ("L2 (m) at_time", p.l2_at_time, 1.0),
+                                    ("collision (%) prefix_mean", p.collision_prefix_mean, 100.0),
+                                    ("collision (%) at_time", p.collision_at_time, 100.0)):
+            lines.append(f"  {label:<26}" + "".join(f"{_f(table[k], scale):>8}" for k in ("1s", "2s", "3s", "avg")))
+    for label, occ in (("occupancy (all voxels)", report.occupancy_all),
+                       ("occupancy (mask_camera)", report.occupancy_camera)):
+        if occ is not None:
+            lines.append(f"{label:<28}mIoU {_f(occ.miou, 100.0)} %   IoU {_f(occ.iou, 100.0)} %")
+    fc = report.forecasting
+    if fc is not None:
+        lines.append(f"{'4D forecasting':<28}{'1s':>8}{'2s':>8}{'3s':>8}{'mean':>8}")
+        for label, table in (("mIoU (%)", fc.miou), ("IoU (%)", fc.iou)):
+            lines.append(f"  {label:<26}" + "".join(f"{_f(table[k], 100.0):>8}" for k in ("1s", "2s", "3s", "mean")))
+    d = report.detection
+    if d is not None:
+        lines.append(f"{'detection (' + d.gt_source + ' GT)':<28}mAP {_f(d.map, 100.0)} %   NDS {_f(d.nds, 100.0)} %")
+    m = report.map
+    if m is not None:
+        lines.append(f"{'map AP (Chamfer)':<28}" + "  ".join(f"{c} {_f(v, 100.0)}" for c, v in m.class_ap.items())
+                     + f"   mAP {_f(m.map, 100.0)} %")
+    return "\n".join(lines)
