@@ -10,6 +10,8 @@ with ``allow_pickle=False``.
 
 from __future__ import annotations
 
+import ast
+import functools
 import io
 import struct
 import zipfile
@@ -19,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["NpzEntry", "encode_array", "npz_bytes", "arrays_to_npz", "read_npz_entries", "npz_headers"]
+__all__ = ["NpzEntry", "encode_array", "npz_bytes", "arrays_to_npz", "read_npz_entries", "npz_headers", "npz_arrays"]
 
 # DOS date of 1980-01-01 00:00:00 (the zip epoch), used for every entry.
 _DOS_DATE = (0 << 9) | (1 << 5) | 1
@@ -28,6 +30,7 @@ _LOCAL = struct.Struct("<4sHHHHHIIIHH")
 _CENTRAL = struct.Struct("<4sBBHHHHHIIIHHHHHII")
 _END = struct.Struct("<4sHHHHIIH")
 _LIMIT = 0xFFFFFFFF
+_HEADER_PEEK = 512  # .npy headers are padded to a multiple of 64 bytes, usually 128 in all
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,8 @@ class NpzEntry:
         size: uncompressed size.
         data: the stored (possibly deflated) bytes.
         dtype, shape: from the ``.npy`` header.
+        header_bytes: length of the ``.npy`` header (the array data starts there).
+        fortran: the array is stored in Fortran order.
     """
 
     name: str
@@ -50,6 +55,8 @@ class NpzEntry:
     data: bytes
     dtype: np.dtype
     shape: tuple[int, ...]
+    header_bytes: int = 0
+    fortran: bool = False
 
 
 def encode_array(name: str, array: np.ndarray, compress: bool = False) -> NpzEntry:
@@ -73,7 +80,8 @@ def encode_array(name: str, array: np.ndarray, compress: bool = False) -> NpzEnt
         method = zipfile.ZIP_DEFLATED
     else:
         data, method = raw, zipfile.ZIP_STORED
-    return NpzEntry(name, method, zlib.crc32(raw), len(raw), data, array.dtype, tuple(array.shape))
+    header = raw.index(b"\n") + 1  # write_array ends its header with a newline
+    return NpzEntry(name, method, zlib.crc32(raw), len(raw), data, array.dtype, tuple(array.shape), header)
 
 
 def npz_bytes(entries: Sequence[NpzEntry]) -> bytes:
@@ -136,19 +144,78 @@ def read_npz_entries(data: bytes) -> list[NpzEntry]:
         if len(stored) != info.compress_size:
             raise ValueError(f"entry {info.filename!r} is truncated")
         try:
-            with zf.open(info) as f:
-                version = np.lib.format.read_magic(f)
-                if version == (1, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_1_0(f)
-                else:
-                    shape, _, dtype = np.lib.format.read_array_header_2_0(f)
-        except (ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+            dtype, shape, header, fortran = _npy_header(stored, info.compress_type)
+        except (ValueError, zlib.error) as exc:
             raise ValueError(f"entry {info.filename!r} has no readable .npy header: {exc}") from None
         if dtype.hasobject:
             raise ValueError(f"entry {info.filename!r} is an object array (pickle)")
         entries.append(NpzEntry(info.filename[:-4], info.compress_type, info.CRC, info.file_size, stored,
-                                dtype, tuple(shape)))
+                                dtype, tuple(shape), header, fortran))
     return entries
+
+
+def _npy_header(stored: bytes, method: int) -> tuple[np.dtype, tuple[int, ...], int, bool]:
+    """dtype, shape, header length and Fortran order from the start of a stored ``.npy`` entry,
+    inflating only what the header needs."""
+    peek = _HEADER_PEEK
+    while True:
+        if method == zipfile.ZIP_DEFLATED:
+            head = zlib.decompressobj(-15).decompress(stored, peek)
+        else:
+            head = stored[:peek]
+        if head[:6] != b"\x93NUMPY" or len(head) < 12:
+            raise ValueError("no .npy magic")
+        major = head[6]
+        if major == 1:
+            (length,), start = struct.unpack("<H", head[8:10]), 10
+        elif major in (2, 3):
+            (length,), start = struct.unpack("<I", head[8:12]), 12
+        else:
+            raise ValueError(f"unknown .npy version {major}")
+        if start + length <= len(head) or len(head) < peek:
+            break
+        peek = start + length  # a long header (structured dtype): read exactly as much as it needs
+    text = head[start:start + length]
+    if len(text) != length:
+        raise ValueError("header runs past the end of the entry")
+    dtype, shape, fortran = _parse_header(text.decode("latin1" if major < 3 else "utf8"))
+    return dtype, shape, start + length, fortran
+
+
+@functools.lru_cache(maxsize=4096)
+def _parse_header(text: str) -> tuple[np.dtype, tuple[int, ...], bool]:
+    # Headers repeat across samples (same dtype and shape); numpy's own parser runs ast.literal_eval
+    # each time, which is most of the cost of re-packing a label file.
+    d = ast.literal_eval(text)
+    if not isinstance(d, dict) or not {"descr", "fortran_order", "shape"} <= set(d):
+        raise ValueError(f"malformed .npy header {text!r}")
+    shape = tuple(int(v) for v in d["shape"])
+    return np.lib.format.descr_to_dtype(d["descr"]), shape, bool(d["fortran_order"])
+
+
+def npz_arrays(data: bytes) -> dict[str, np.ndarray]:
+    """The arrays of ``.npz`` bytes, each inflated in one call.
+
+    Unlike ``np.load`` this does not CRC the inflated data (about 0.5 ms per MB): callers check the
+    whole member's bytes first (the reader compares them with the CRC-32 in ``meta.json``).
+    The arrays are read-only views of the inflated bytes.
+
+    Raises:
+        ValueError: not a valid ``.npz`` of plain arrays, or an entry that inflates to the wrong size.
+    """
+    out = {}
+    for e in read_npz_entries(data):
+        try:
+            raw = zlib.decompress(e.data, -15, e.size) if e.method == zipfile.ZIP_DEFLATED else e.data
+        except zlib.error as exc:
+            raise ValueError(f"entry {e.name!r} does not inflate: {exc}") from None
+        count = int(np.prod(e.shape, dtype=np.int64))
+        if len(raw) != e.size or e.header_bytes + count * e.dtype.itemsize != e.size:
+            raise ValueError(f"entry {e.name!r} holds {len(raw)} bytes, its header needs "
+                             f"{e.header_bytes + count * e.dtype.itemsize}")
+        arr = np.frombuffer(raw, e.dtype, count=count, offset=e.header_bytes)
+        out[e.name] = arr.reshape(e.shape, order="F" if e.fortran else "C")
+    return out
 
 
 def npz_headers(data: bytes) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:

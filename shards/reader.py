@@ -16,9 +16,7 @@ or ``WebDataset(...).compose(...)``)::
 
 from __future__ import annotations
 
-import io
 import json
-import zipfile
 import zlib
 from dataclasses import replace
 from pathlib import Path
@@ -31,6 +29,7 @@ from datatools.grid import GridSpec
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from shards.manifest import ShardManifest
+from shards.npz import npz_arrays
 from shards.sample import GROUP_TYPES, SampleMeta, ShardSample, SupervisionFlags
 from shards.schema import (
     CAMERA_MEMBERS,
@@ -60,9 +59,11 @@ def decode_sample(raw: dict, grid: Optional[GridSpec] = None, check_crc: bool = 
             stages yield it (before any ``.decode()``).
         grid: the manifest's grid, to check occupancy shapes; None accepts any grid shape.
         check_crc: compare every member with the CRC-32 recorded in ``meta.json`` (about 0.5 ms
-            per MB); this is what catches a flipped byte inside a JPEG.
+            per MB of the compressed members); this catches a flipped byte anywhere, JPEGs included.
+            Arrays are inflated without zip's own CRC over the inflated data, which this makes
+            redundant; with ``check_crc=False`` nothing is checksummed.
     Returns:
-        The typed sample (images not decoded: see :func:`decode_images`).
+        The typed sample (images not decoded: see :func:`decode_images`); its arrays are read-only.
     Raises:
         DataError: unknown schema version (``unknown_schema``), a missing, extra or damaged member,
             or an array that disagrees with the schema (``corrupt_shard``); it names shard and key.
@@ -143,9 +144,8 @@ def decode_sample(raw: dict, grid: Optional[GridSpec] = None, check_crc: bool = 
 
 def _load_npz(data: bytes, name: str, fail) -> dict[str, np.ndarray]:
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        return npz_arrays(data)
+    except ValueError as exc:
         raise fail(f"member {name} cannot be read: {exc}") from None
 
 
@@ -227,36 +227,33 @@ def decode_images(sample: ShardSample, reduce: int = 1) -> ShardSample:
     if reduce not in _REDUCE:
         raise ValueError(f"reduce must be one of {REDUCE_FLAGS}, got {reduce}")
     flag = getattr(cv2, _REDUCE[reduce])
-    decoded: list[Optional[np.ndarray]] = []
-    for channel, data in zip(CAMERA_CHANNELS, sample.jpeg):
-        if data is None:
-            decoded.append(None)
-            continue
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-        if img is None:
-            raise DataError(f"{channel} JPEG cannot be decoded", sample.meta.url or None, sample.meta.token,
-                            kind="corrupt_image")
-        decoded.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-    shapes = {d.shape for d in decoded if d is not None}
-    if len(shapes) > 1:
-        raise DataError(f"cameras decode to different sizes {sorted(shapes)}", sample.meta.url or None,
-                        sample.meta.token, kind="corrupt_image")
     calib = sample.calib
-    if not shapes:
-        return replace(sample, images=np.zeros((len(CAMERA_CHANNELS), 0, 0, 3), np.uint8))
-    h, w, _ = shapes.pop()
-    images = np.zeros((len(CAMERA_CHANNELS), h, w, 3), np.uint8)
+    c = len(CAMERA_CHANNELS)
+    images: Optional[np.ndarray] = None
     intrinsics = calib.intrinsics.copy()
     size = calib.image_size.copy()
-    for i, img in enumerate(decoded):
-        if img is None:
+    for i, (channel, data) in enumerate(zip(CAMERA_CHANNELS, sample.jpeg)):
+        if data is None:
             continue
-        images[i] = img
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+        if bgr is None:
+            raise DataError(f"{channel} JPEG cannot be decoded", sample.meta.url or None, sample.meta.token,
+                            kind="corrupt_image")
+        h, w = bgr.shape[:2]
+        if images is None:
+            # Absent cameras stay zero; present ones are converted straight into their slot (no copy).
+            images = np.zeros((c, h, w, 3), np.uint8) if len(sample.meta.cameras) < c else np.empty((c, h, w, 3),
+                                                                                                     np.uint8)
+        elif images.shape[1:3] != (h, w):
+            raise DataError(f"cameras decode to different sizes ({images.shape[2]}x{images.shape[1]} and "
+                            f"{w}x{h})", sample.meta.url or None, sample.meta.token, kind="corrupt_image")
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=images[i])
         # Scale by the sizes actually produced (libjpeg rounds odd sizes up).
-        sx, sy = w / calib.image_size[i, 0], h / calib.image_size[i, 1]
-        intrinsics[i, 0] *= sx
-        intrinsics[i, 1] *= sy
+        intrinsics[i, 0] *= w / calib.image_size[i, 0]
+        intrinsics[i, 1] *= h / calib.image_size[i, 1]
         size[i] = (w, h)
+    if images is None:
+        return replace(sample, images=np.zeros((c, 0, 0, 3), np.uint8))
     return replace(sample, images=images, calib=replace(calib, intrinsics=intrinsics, image_size=size))
 
 

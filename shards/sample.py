@@ -2,7 +2,8 @@
 
 Each label group is its own frozen dataclass whose field names are the array names of its
 ``.npz`` member (see :mod:`shards.schema`), and is None on a sample that lacks the member. Arrays
-keep the dtypes they are stored with; the trainer's collate casts them for the model.
+keep the dtypes they are stored with and are read-only views of the inflated bytes (the trainer's
+collate casts, and so copies, them for the model; copy before writing into one).
 """
 
 from __future__ import annotations

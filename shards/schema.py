@@ -17,6 +17,7 @@ A symbol takes one value within a sample; ``C``, ``X``, ``Y``, ``Z`` are fixed b
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from typing import Optional, Union
@@ -276,7 +277,7 @@ def check_header(spec: ArraySpec, dtype: np.dtype, shape: tuple[int, ...], dims:
         return f"{spec.name}: shape {shape}, expected {_shape_text(spec.shape)}"
     fixed = {"C": len(CAMERA_CHANNELS)}
     if grid is not None:
-        fixed.update(zip(_GRID, grid.shape))
+        fixed.update(zip(_GRID, _grid_shape(grid)))
     for axis, (want, got) in enumerate(zip(spec.shape, shape)):
         if isinstance(want, int):
             expected = want
@@ -288,6 +289,11 @@ def check_header(spec: ArraySpec, dtype: np.dtype, shape: tuple[int, ...], dims:
             return (f"{spec.name}: shape {shape}, expected {_shape_text(spec.shape)} "
                     f"(axis {axis} should be {expected})")
     return None
+
+
+@functools.lru_cache(maxsize=16)
+def _grid_shape(grid: GridSpec) -> tuple[int, int, int]:
+    return grid.shape  # computed with numpy on every access; checked once per array in the writer's loop
 
 
 def canonical_json(doc: dict) -> bytes:

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import queue
 import tarfile
+import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,29 +153,11 @@ def write_shard(plan: ShardPlan, out_dir: Path, grid: GridSpec, strict: bool = F
     try:
         with open(tmp, "wb") as f:
             tar = _TarStream(f)
-            pending: Optional[LoadedSample] = None
-            # One sample of look-ahead: a sample's meta says whether it is the shard's last, which is
-            # only known once the next planned sample has loaded (or failed to).
-            for sample in plan.samples:
-                try:
-                    loaded = load_sample(sample, grid)
-                except DataError as exc:
-                    if strict:
-                        raise
-                    problems.append(Problem.from_error(exc, "skipped", plan.name))
-                    loaded = None
-                if loaded is not None:
-                    if strict and loaded.problems:
-                        raise loaded.problems[0]
-                    problems.extend(Problem.from_error(p, "noted", plan.name) for p in loaded.problems)
-                    if pending is not None:
-                        entries.append(_write_sample(tar, pending, len(entries), False))
-                    pending = loaded
-                if on_sample is not None:
-                    on_sample()
-            if pending is not None:
-                entries.append(_write_sample(tar, pending, len(entries), True))
-            tar.close()
+            try:
+                _write_samples(plan, tar, grid, strict, problems, entries, on_sample)
+                tar.close()
+            finally:
+                tar.stop()
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
@@ -183,6 +167,32 @@ def write_shard(plan: ShardPlan, out_dir: Path, grid: GridSpec, strict: bool = F
         raise
     entry = ShardEntry(plan.name, tar.sha256.hexdigest(), tar.position, plan.scenes, tuple(entries))
     return ShardResult(entry, plan.fingerprint, tuple(problems))
+
+
+def _write_samples(plan: ShardPlan, tar: _TarStream, grid: GridSpec, strict: bool, problems: list[Problem],
+                   entries: list[SampleEntry], on_sample: Optional[Callable[[], None]]) -> None:
+    pending: Optional[LoadedSample] = None
+    # One sample of look-ahead: a sample's meta says whether it is the shard's last, which is
+    # only known once the next planned sample has loaded (or failed to).
+    for sample in plan.samples:
+        try:
+            loaded = load_sample(sample, grid)
+        except DataError as exc:
+            if strict:
+                raise
+            problems.append(Problem.from_error(exc, "skipped", plan.name))
+            loaded = None
+        if loaded is not None:
+            if strict and loaded.problems:
+                raise loaded.problems[0]
+            problems.extend(Problem.from_error(p, "noted", plan.name) for p in loaded.problems)
+            if pending is not None:
+                entries.append(_write_sample(tar, pending, len(entries), False))
+            pending = loaded
+        if on_sample is not None:
+            on_sample()
+    if pending is not None:
+        entries.append(_write_sample(tar, pending, len(entries), True))
 
 
 def _write_sample(tar: _TarStream, loaded: LoadedSample, position: int, last: bool) -> SampleEntry:
@@ -196,16 +206,34 @@ def _write_sample(tar: _TarStream, loaded: LoadedSample, position: int, last: bo
 
 
 class _TarStream:
-    """A write-only tar with fixed headers that hashes what it writes (ustar, one write per member)."""
+    """A write-only tar with fixed headers that hashes what it writes (ustar, one write per member).
+
+    Hashing runs on a helper thread, in write order: it releases the GIL, so SHA-256 (about 1 ms
+    per MB, the writer's largest cost) overlaps with reading, checking and writing the members.
+    """
 
     def __init__(self, f: BinaryIO) -> None:
         self.f = f
         self.sha256 = hashlib.sha256()
         self.position = 0
+        self._queue: queue.Queue = queue.Queue(maxsize=64)
+        self._error: Optional[BaseException] = None
+        self._thread: Optional[threading.Thread] = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while (chunk := self._queue.get()) is not None:
+            if self._error is None:
+                try:
+                    self.sha256.update(chunk)
+                except BaseException as exc:  # handed to the writing thread at its next write or close
+                    self._error = exc
 
     def _write(self, data: bytes) -> None:
-        self.sha256.update(data)
+        if self._error is not None:
+            raise self._error
         self.f.write(data)
+        self._queue.put(data)
         self.position += len(data)
 
     def add(self, name: str, data: bytes, mtime: int) -> None:
@@ -222,8 +250,19 @@ class _TarStream:
             self._write(bytes(pad))
 
     def close(self) -> None:
+        """Write the end-of-archive blocks and wait for every byte to be hashed."""
         end = self.position + 2 * _BLOCK
         self._write(bytes(2 * _BLOCK + (-end % _RECORD)))
+        self.stop()
+        if self._error is not None:
+            raise self._error
+
+    def stop(self) -> None:
+        """End the helper thread (idempotent; also on the error path)."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
 
 
 def _calib_npz(s: SampleInput) -> bytes:
