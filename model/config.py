@@ -215,6 +215,8 @@ class LossConfig:
         plan_weight: trajectory L1 (GenAD's planning regression); plan_yaw_weight scales its yaw part.
         future_occ_weight / future_lovasz_weight: the future-scene objective against future labels.
         future_repr_weight: against the representation from future observations (when given).
+        future_loss_steps: future steps (1-based) the future-scene terms supervise; all six by
+            default, ``tiny`` takes the 1 s / 2 s / 3 s horizons (2, 4, 6) to halve the splatting.
         flow_weight: optional direct supervision of Gaussian flow by the label's voxel flow (not in
             the paper; 0 by default).
         focal_alpha / focal_gamma: focal-loss parameters of detection and map classification.
@@ -239,6 +241,7 @@ class LossConfig:
     future_occ_weight: float = 0.5
     future_lovasz_weight: float = 0.5
     future_repr_weight: float = 0.5
+    future_loss_steps: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
     flow_weight: float = 0.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
@@ -264,8 +267,9 @@ def paper_config() -> GaussianADConfig:
 def tiny_config() -> GaussianADConfig:
     """A CPU-sized model for tests and the demo.
 
-    4,096 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN), 96x160 images, occupancy on a 1 m grid
-    (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame.
+    4,096 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
+    occupancy on a 1 m grid (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame,
+    future-scene loss at the 1 s / 2 s / 3 s steps.
     """
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
     model = ModelConfig(
@@ -273,7 +277,7 @@ def tiny_config() -> GaussianADConfig:
         scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1,
         backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
                                 out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),
-        fpn=FPNConfig(channels=64, num_levels=4),
+        fpn=FPNConfig(channels=64, num_levels=3),
         encoder=EncoderConfig(num_blocks=2, num_groups=4, num_learnable_points=2, self_voxel_size=1.0,
                               self_conv_layers=1, max_mean_delta=3.0, ffn_ratio=2, dropout=0.0),
         temporal=TemporalConfig(history_frames=1, after_block=0, voxel_size=2.0),
@@ -281,7 +285,7 @@ def tiny_config() -> GaussianADConfig:
         heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
                           num_heads=4, num_modes=3, planning_layers=1),
     )
-    return _validated(GaussianADConfig(name="tiny", model=model, loss=LossConfig()))
+    return _validated(GaussianADConfig(name="tiny", model=model, loss=LossConfig(future_loss_steps=(2, 4, 6))))
 
 
 _PRESETS: dict[str, Callable[[], GaussianADConfig]] = {"tiny": tiny_config, "paper": paper_config}
@@ -438,6 +442,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append(f"model.heads.map_range must be (xmin, ymin, xmax, ymax), got {h.map_range}")
     if min(h.num_agent_queries, h.num_map_queries, h.num_modes, h.future_steps, h.map_points) < 1:
         problems.append("model.heads query, mode, step and point counts must be positive")
+    if any(k < 1 or k > h.future_steps for k in cfg.loss.future_loss_steps):
+        problems.append(f"loss.future_loss_steps must lie in 1..{h.future_steps}, got {cfg.loss.future_loss_steps}")
     weights = cfg.loss.occ_class_weights
     if weights and len(weights) != 17:
         problems.append(f"loss.occ_class_weights needs 17 values (classes 1..16, empty), got {len(weights)}")

@@ -20,7 +20,8 @@ class QueryDecoderLayer(nn.Module):
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True) if self_attn else None
         self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.ffn = FFN(dim, dim * ffn_ratio, dropout)
-        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.norm1 = nn.LayerNorm(dim) if self_attn else None
+        self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim)
 
     def forward(self, query: Tensor, query_pos: Tensor, memory: Tensor, memory_pos: Tensor,
                 memory_mask: Tensor | None = None) -> Tensor:

@@ -66,7 +66,9 @@ class GaussianAD(nn.Module):
         self.anchor_scales = nn.Parameter(torch.full((n, 3), float(torch.logit(torch.tensor(unit_scale)))))
         self.anchor_rotations = nn.Parameter(torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(n, 1))
         self.anchor_opacities = nn.Parameter(torch.full((n,), float(torch.logit(torch.tensor(m.init_opacity)))))
-        self.anchor_semantics = nn.Parameter(torch.zeros(n, NUM_SEMANTIC_CLASSES))
+        # Small random logits: a uniform start would give every Gaussian the same (first) class, and
+        # the flow, which moves only dynamic-class Gaussians, would get no gradient at all.
+        self.anchor_semantics = nn.Parameter(0.1 * torch.randn(n, NUM_SEMANTIC_CLASSES))
         self.anchor_features = nn.Parameter(torch.zeros(n, d))
         self.embed = GaussianEmbed(d, m.grid)
         self.blocks = nn.ModuleList([

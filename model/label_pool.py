@@ -48,19 +48,16 @@ def pool_labels(labels: Tensor, valid: Tensor, factor: tuple[int, int, int]) -> 
     nd = len(lead)
     perm = list(range(nd)) + [nd, nd + 2, nd + 4, nd + 1, nd + 3, nd + 5]
     blocks = blocks.permute(*perm).reshape(*lead, x // fx, y // fy, z // fz, fx * fy * fz)
-    best_count = torch.zeros(blocks.shape[:-1], dtype=torch.int64, device=labels.device)
-    best_class = torch.zeros_like(best_count)
-    for c in range(1, 17):
-        count = (blocks == c).sum(-1)
-        better = count > best_count
-        best_class = torch.where(better, torch.full_like(best_class, c), best_class)
-        best_count = torch.maximum(best_count, count)
-    any_unknown = (blocks == OCC_UNKNOWN).any(-1)
-    any_empty = (blocks == 17).any(-1)
-    out = torch.zeros_like(best_class)
-    out = torch.where(any_empty, torch.full_like(out, 17), out)
-    out = torch.where(any_unknown, torch.full_like(out, OCC_UNKNOWN), out)
-    out = torch.where(best_count > 0, best_class, out)
+    # Histogram of each block over 19 bins: ids 0..17 and 255 -> bin 18.
+    bins = torch.where(blocks == OCC_UNKNOWN, torch.full_like(blocks, 18), blocks.clamp(0, 17))
+    hist = torch.zeros(*blocks.shape[:-1], 19, dtype=torch.int32, device=labels.device)
+    hist.scatter_add_(-1, bins, torch.ones_like(bins, dtype=torch.int32))
+    known = hist[..., 1:17]
+    best_count, best = known.max(dim=-1)          # first maximum: ties go to the lower id
+    out = torch.zeros(best.shape, dtype=torch.int64, device=labels.device)
+    out = torch.where(hist[..., 17] > 0, torch.full_like(out, 17), out)
+    out = torch.where(hist[..., 18] > 0, torch.full_like(out, OCC_UNKNOWN), out)
+    out = torch.where(best_count > 0, best.to(torch.int64) + 1, out)
     vblocks = valid.reshape(*lead, x // fx, fx, y // fy, fy, z // fz, fz).permute(*perm)
     pooled_valid = vblocks.reshape(*lead, x // fx, y // fy, z // fz, -1).any(-1)
     return out, pooled_valid

@@ -207,6 +207,8 @@ def compute_losses(output: ModelOutput, batch: Batch, cfg: GaussianADConfig,
         steps = min(len(future_sets), batch.future_semantics.shape[1])
         per_sample: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(b)]
         for k in range(steps):
+            if k + 1 not in lc.future_loss_steps:
+                continue
             want = sup.future_occupancy & batch.future_valid[:, k]
             if not bool(want.any()):
                 continue
@@ -227,6 +229,8 @@ def compute_losses(output: ModelOutput, batch: Batch, cfg: GaussianADConfig,
     if lc.future_repr_weight and future_reference is not None and bool(future_reference.valid.any()):
         per_sample_re: list[list[Tensor]] = [[] for _ in range(b)]
         for k in range(min(len(future_sets), len(future_reference.gaussians))):
+            if k + 1 not in lc.future_loss_steps:
+                continue
             sel = torch.nonzero(future_reference.valid[:, k], as_tuple=False)[:, 0]
             if sel.numel() == 0:
                 continue

@@ -28,10 +28,12 @@ NUM_OCC_CHANNELS = 17
 
 def occupancy_log_probs(field: Tensor, eps: float = 1e-4) -> Tensor:
     """Semantic field ``(..., 16)`` -> log class probabilities ``(..., 17)`` (ids 1..16, empty)."""
-    rho = field.sum(-1, keepdim=True).clamp_min(eps)
+    pos = field.clamp_min(0)
+    total = pos.sum(-1, keepdim=True)
+    rho = total.clamp_min(eps)
     log_empty = -rho
     log_occupied = torch.log(-torch.expm1(-rho))
-    sem = (field.clamp_min(0) + eps / field.shape[-1]) / (rho + eps)
+    sem = (pos + eps / field.shape[-1]) / (total + eps)      # sums to 1; uniform where nothing reaches
     return torch.cat([log_occupied + torch.log(sem), log_empty], dim=-1)
 
 

@@ -90,8 +90,10 @@ def lovasz_softmax(probs: Tensor, target: Tensor) -> Tensor:
     """
     if probs.shape[0] == 0:
         return probs.sum() * 0.0
-    fg = torch.nn.functional.one_hot(target, probs.shape[1]).to(probs.dtype)      # (V, C)
-    errors = (fg - probs).abs()
+    present = torch.unique(target)
+    # Only present classes enter the mean, so only their columns are sorted.
+    fg = (target[:, None] == present[None]).to(probs.dtype)                          # (V, Cp)
+    errors = (fg - probs[:, present]).abs()
     errors_sorted, perm = torch.sort(errors, dim=0, descending=True)
     fg_sorted = fg.gather(0, perm)
     gts = fg_sorted.sum(0)
@@ -99,9 +101,7 @@ def lovasz_softmax(probs: Tensor, target: Tensor) -> Tensor:
     union = gts + (1.0 - fg_sorted).cumsum(0)
     jaccard = 1.0 - intersection / union
     jaccard = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]], dim=0)
-    per_class = (errors_sorted * jaccard).sum(0)
-    present = gts > 0
-    return per_class[present].mean()
+    return (errors_sorted * jaccard).sum(0).mean()
 
 
 def lovasz_softmax_reference(probs: Tensor, target: Tensor) -> Tensor:

@@ -1,24 +1,40 @@
-"""Make spconv's CPU wheel train: its backward asks CUDA for the current stream.
+"""Make spconv 2.3's CPU wheel train correctly. Two fixes, installed once on import:
 
-spconv 2.3's ops (``spconv.pytorch.ops``, ``spconv.pytorch.hash``) obtain a stream handle through
-``spconv.pytorch.cppcore.get_current_stream``, which calls ``torch.cuda.current_stream()``; on a
-CPU-only torch that raises, so every backward through a sparse convolution fails although the CPU
-kernels themselves do not use a stream. :func:`ensure_spconv_cpu_backward` rebinds that getter, in
-each module that imported it, to one that returns the CUDA stream when CUDA is available and ``0``
-(the null stream, ignored by the CPU kernels) otherwise. It is idempotent and runs when this module is
-imported; every module of the model that uses spconv imports ``spconv`` through here.
+1. **Backward on a CPU-only torch.** spconv's ops (``spconv.pytorch.ops``, ``spconv.pytorch.hash``)
+   obtain a stream handle through ``spconv.pytorch.cppcore.get_current_stream``, which calls
+   ``torch.cuda.current_stream()``; on a CPU-only torch that raises, so every backward through a
+   sparse convolution fails although the CPU kernels do not use a stream. The getter is rebound, in
+   each module that imported it, to one that returns the CUDA stream when CUDA is available and ``0``
+   (the null stream, ignored by the CPU kernels) otherwise.
+2. **A data race on CPU.** With more than one torch thread, the CPU path of ``ops.indice_conv``
+   (gather, GEMM, scatter-add) returns wrong, non-repeatable results once a few thousand sites are
+   active (identical inputs gave outputs differing by ~0.5; with one thread they are exact and match
+   a dense convolution). spconv's CPU compute ops are therefore wrapped to run with one intra-op
+   thread when their tensors are on the CPU (the thread count is restored afterwards); CUDA calls
+   are untouched.
+
+Every module of the model that uses spconv imports it through here (``from model.spconv_compat
+import spconv``).
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
+from typing import Any, Callable
 
 import torch
 
 __all__ = ["ensure_spconv_cpu_backward", "spconv"]
 
 _PATCHED = False
-_MODULES = ("spconv.pytorch.cppcore", "spconv.pytorch.ops", "spconv.pytorch.hash")
+_STREAM_MODULES = ("spconv.pytorch.cppcore", "spconv.pytorch.ops", "spconv.pytorch.hash")
+_CPU_SERIAL_OPS = (
+    "get_indice_pairs", "get_indice_pairs_implicit_gemm", "indice_conv", "fused_indice_conv",
+    "indice_conv_backward", "implicit_gemm", "implicit_gemm_backward", "indice_maxpool",
+    "indice_maxpool_backward", "indice_maxpool_implicit_gemm", "indice_maxpool_implicit_gemm_backward",
+    "indice_avgpool_implicit_gemm", "indice_avgpool_implicit_gemm_backward",
+)
 
 
 def _current_stream_or_null() -> int:
@@ -27,15 +43,43 @@ def _current_stream_or_null() -> int:
     return 0
 
 
+def _on_cuda(args: tuple, kwargs: dict) -> bool:
+    for v in (*args, *kwargs.values()):
+        if isinstance(v, torch.Tensor):
+            return v.is_cuda
+    return False
+
+
+def _serial_on_cpu(fn: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        threads = torch.get_num_threads()
+        if threads == 1 or _on_cuda(args, kwargs):
+            return fn(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+
+    wrapper.__spconv_serial__ = True  # type: ignore[attr-defined]
+    return wrapper
+
+
 def ensure_spconv_cpu_backward() -> None:
-    """Install the stream getter in spconv (once)."""
+    """Install both fixes in spconv (idempotent)."""
     global _PATCHED
     if _PATCHED:
         return
-    for name in _MODULES:
+    for name in _STREAM_MODULES:
         mod = importlib.import_module(name)
         if hasattr(mod, "get_current_stream"):
             mod.get_current_stream = _current_stream_or_null
+    ops = importlib.import_module("spconv.pytorch.ops")
+    for name in _CPU_SERIAL_OPS:
+        fn = getattr(ops, name, None)
+        if fn is not None and not getattr(fn, "__spconv_serial__", False):
+            setattr(ops, name, _serial_on_cpu(fn))
     _PATCHED = True
 
 

@@ -1,0 +1,109 @@
+"""The full model on ``tiny``: shapes, finite gradients for every parameter, eval outputs, temporal
+state and pruning."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from model.config import build_config, tiny_config
+from model.gaussianad import FutureReference, build_model, compute_losses
+from model.pruning import semantic_confidence
+from model.testing import make_synthetic_batch
+
+
+@pytest.fixture(scope="module")
+def tiny_step():
+    """One training forward/backward of the unmodified ``tiny`` preset on a 0.5 m label grid."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    model = build_model(cfg).train()
+    batch = make_synthetic_batch(cfg, batch_size=1, seed=0)
+    out = model(batch)
+    ref = FutureReference(tuple(g.detach() for g in out.future_planned), torch.ones(1, 6, dtype=torch.bool))
+    losses = compute_losses(out, batch, cfg, future_reference=ref)
+    losses.total.backward()
+    return cfg, model, batch, out, losses
+
+
+def test_every_parameter_gets_a_finite_gradient(tiny_step):
+    cfg, model, _, _, losses = tiny_step
+    assert all(t.samples == 1 for name, t in losses.terms() if name != "flow")   # flow: weight 0
+    assert torch.isfinite(losses.total)
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
+    assert not bad, bad
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    # Hidden layers behind zero-initialised output layers legitimately start with zero gradient.
+    assert sum(bool(g.abs().sum() > 0) for g in grads) >= 0.8 * len(grads)
+    for name in ("anchor_means", "anchor_opacities", "planning.ego_query", "flow.mlp.2.weight",
+                 "temporal.conv.weight", "blocks.0.self_encoding.convs.0.weight", "neck.net.0.weight",
+                 "backbone.conv1.weight"):
+        assert dict(model.named_parameters())[name].grad.abs().sum() > 0, name
+
+
+def test_output_shapes(tiny_step):
+    cfg, _, _, out, _ = tiny_step
+    h = cfg.model.heads
+    x, y, z = cfg.model.grid.shape
+    assert out.occ_log_probs.shape == (1, x, y, z, 17) and out.occupancy.shape == (1, x, y, z)
+    assert int(out.occupancy.min()) >= 1 and int(out.occupancy.max()) <= 17
+    assert out.waypoints.shape == (1, h.future_steps, 3)
+    assert out.boxes.boxes.shape == (1, h.num_agent_queries, 7)
+    assert out.boxes.futures.shape == (1, h.num_agent_queries, h.num_modes, h.future_steps, 2)
+    torch.testing.assert_close(out.boxes.future_probs.sum(-1), torch.ones(1, h.num_agent_queries))
+    assert out.map_elements.polylines.shape == (1, h.num_map_queries, h.map_points, 2)
+    assert out.flow.displacements.shape == (1, cfg.model.num_gaussians, h.future_steps, 3)
+    assert len(out.future_current) == len(out.future_planned) == h.future_steps
+    assert out.future_occupancy is None            # training mode does not splat the forecasts
+    assert len(out.state.frames) == cfg.model.temporal.history_frames
+
+
+def test_flow_moves_only_dynamic_gaussians(tiny_step):
+    _, _, _, out, _ = tiny_step
+    moved = (out.future_current[2].means - out.gaussians.means).norm(dim=-1) > 0
+    assert not (moved & ~out.flow.dynamic).any()
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = build_config("tiny", {"model.num_gaussians": "1024", "model.label_grid.voxel_size": "1,1,1",
+                                "model.grid.voxel_size": "2,2,2", "model.image_size": "64,96",
+                                "model.prune_ratio": "0.25"})
+    torch.manual_seed(1)
+    model = build_model(cfg).eval()
+    batch = make_synthetic_batch(cfg, batch_size=2, seed=1)
+    return cfg, model, batch
+
+
+def test_eval_outputs_and_pruning(small):
+    cfg, model, batch = small
+    with torch.no_grad():
+        out = model(batch)
+    x, y, z = cfg.model.grid.shape
+    assert out.future_occupancy.shape == (2, 6, x, y, z)
+    assert out.gaussians.num == 1024 - 256
+    assert out.state.frames[0].means.shape[1] == 1024          # the temporal state keeps every Gaussian
+    full = model.initial_gaussians(2)
+    assert full.num == 1024
+    conf = semantic_confidence(out.gaussians)
+    assert torch.isfinite(conf).all()
+
+
+def test_temporal_state_and_scene_reset(small):
+    cfg, model, batch = small
+    with torch.no_grad():
+        first = model(batch)
+        fresh = model(batch, prev_state=None)
+        reset = model(batch, prev_state=first.state)             # is_first is True for both samples
+        cont = model(dataclasses.replace(batch, is_first=torch.tensor([False, True])), prev_state=first.state)
+    # Features carry the history (a fresh model's refinement does not yet turn them into geometry).
+    torch.testing.assert_close(reset.detection.logits, fresh.detection.logits)
+    torch.testing.assert_close(reset.waypoints, fresh.waypoints)
+    assert not torch.allclose(cont.detection.logits[0], fresh.detection.logits[0])
+    torch.testing.assert_close(cont.detection.logits[1], fresh.detection.logits[1])
+    with pytest.raises(ValueError, match="batch size|samples"):
+        model(make_synthetic_batch(cfg, batch_size=1, seed=2), prev_state=first.state)
