@@ -46,7 +46,6 @@ def _tars(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.glob("*.tar"))}
 
 
-@pytest.mark.slow
 def test_splits_share_a_folder_with_scenes_whole_and_in_time_order(world, tmp_path):
     root, _, src = world
     out = tmp_path / "s"
