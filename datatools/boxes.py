@@ -113,16 +113,23 @@ def _box_hits(points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: np.
     center = np.asarray(center, np.float64).reshape(-1, 3)
     size = np.asarray(size, np.float64).reshape(-1, 3)
     yaw = np.asarray(yaw, np.float64).reshape(-1)
-    # One box at a time keeps memory at O(N) for multi-million-point aggregated clouds; a cheap
-    # bounding-sphere test first means only the few nearby points get rotated.
+    # One box at a time keeps memory at O(N) for multi-million-point aggregated clouds. Points are
+    # sorted by x once, so each box only looks at the slab of points within its bounding radius in x,
+    # then a bounding-sphere test, then the exact one: only the few nearby points get rotated.
     radius2 = (size ** 2).sum(axis=1) / 4
+    order = np.argsort(p[:, 0], kind="stable")
+    xs = p[order, 0]
     for b in range(len(center)):
-        d = p - center[b]
-        near = np.flatnonzero((d * d).sum(axis=1) <= radius2[b] + 1e-9)
+        reach = np.sqrt(radius2[b] + 1e-9) + 1e-9
+        lo = int(np.searchsorted(xs, center[b, 0] - reach, side="left"))
+        hi = int(np.searchsorted(xs, center[b, 0] + reach, side="right"))
+        cand = np.sort(order[lo:hi])
+        d = p[cand] - center[b]
+        near = cand[(d * d).sum(axis=1) <= radius2[b] + 1e-9]
         if len(near) == 0:
             yield b, near
             continue
-        dn = d[near]
+        dn = p[near] - center[b]
         c, s = np.cos(yaw[b]), np.sin(yaw[b])
         lx = c * dn[:, 0] + s * dn[:, 1]
         ly = -s * dn[:, 0] + c * dn[:, 1]

@@ -54,12 +54,16 @@ class OccConfig:
             meshing (0 reproduces SurroundOcc's crop exactly); the margin keeps Poisson's open
             boundary out of the grid and covers the LiDAR-frame grid of the SurroundOcc export.
         static_downsample: default mode: the static map is averaged on cells of this size before
-            normals and meshing (0 keeps every point). Far below the 0.5 m voxel.
+            normals and meshing (0 keeps every point); 0.2 m keeps several samples per 0.5 m voxel.
         static_cell: default mode: the Poisson depth of the scene-wide static mesh is chosen so its
-            finest octree cell is at most this size, whatever the scene's extent.
+            finest octree cell is at most this size, whatever the scene's extent (depth 9 for a
+            200 m scene). ``poisson_depth`` 10 over a 100 m crop, as in the faithful mode, means
+            0.1 m cells; over a whole scene that costs minutes, and the quality benchmark shows no
+            gain over 0.5 m cells once the points themselves are kept (``include_points``).
         max_static_depth: upper bound on that depth (memory and time).
         object_downsample: default mode: cell for averaging an object's box-frame cloud.
-        object_cell: default mode: finest octree cell of an object's own mesh.
+        object_cell: default mode: finest octree cell of the objects' meshes (all objects of a scene
+            are meshed in one reconstruction, laid out side by side).
         min_object_points_to_mesh: default mode: an object with fewer accumulated points is not
             meshed; its points themselves mark its voxels.
         include_points: default mode: the voxels of the aggregated points themselves are occupied
@@ -81,11 +85,11 @@ class OccConfig:
     density_quantile: float = 0.1
     poisson_threads: int = 1
     crop_margin: float = 2.0
-    static_downsample: float = 0.1
-    static_cell: float = 0.2
+    static_downsample: float = 0.2
+    static_cell: float = 0.5
     max_static_depth: int = 12
     object_downsample: float = 0.05
-    object_cell: float = 0.1
+    object_cell: float = 0.2
     min_object_points_to_mesh: int = 50
     include_points: bool = True
     semantic_max_distance: float = 1.0

@@ -71,9 +71,11 @@ def voxel_downsample(points: np.ndarray, cell: float, *attributes: np.ndarray) -
     key3 -= key3.min(axis=0)
     span = key3.max(axis=0) + 1
     key = (key3[:, 0] * span[1] + key3[:, 1]) * span[2] + key3[:, 2]
-    _, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
-    mean = np.stack([np.bincount(inverse, weights=p[:, a], minlength=len(first)) for a in range(3)], axis=1)
-    mean /= counts[:, None]
+    order = np.argsort(key)
+    starts = np.flatnonzero(np.r_[True, np.diff(key[order]) != 0])
+    counts = np.diff(np.r_[starts, len(order)])
+    mean = np.add.reduceat(p[order], starts, axis=0) / counts[:, None]
+    first = np.minimum.reduceat(order, starts)  # the cell's first point in input order, whatever the sort
     return (mean.astype(np.float32), *(np.asarray(a)[first] for a in attributes))
 
 
@@ -141,3 +143,57 @@ def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, densit
     if density_quantile > 0:
         vertices = vertices[densities >= np.quantile(densities, density_quantile)]
     return vertices
+
+
+def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: float, density_quantile: float,
+                          threads: int = 1, max_depth: int = 12) -> list[np.ndarray]:
+    """Poisson surfaces of many small clouds (e.g. objects in their own frames) in one reconstruction.
+
+    Each Poisson call costs about a quarter of a second before it looks at a single point, which
+    dominates for objects of a few thousand points. The clouds are laid out side by side on a square
+    lattice whose pitch leaves empty space between them, meshed together, and the vertices are split
+    back by lattice cell and trimmed per cloud (each cloud's own density quantile), so the result is
+    what separate reconstructions at the same cell size would give, up to Poisson's global solve.
+
+    Args:
+        clouds: ``(points (N_i, 3), normals (N_i, 3))`` per cloud, each in its own frame, metres.
+        cell: finest octree cell wanted, metres (sets the depth over the whole lattice).
+        density_quantile: per-cloud trim, as :func:`poisson_vertices`.
+        threads: Poisson threads.
+        max_depth: upper bound on the octree depth.
+    Returns:
+        Vertices ``(V_i, 3)`` float64 per cloud, in that cloud's own frame; a cloud with fewer than
+        :data:`MIN_POISSON_POINTS` points comes back as its points.
+    """
+    out: list[np.ndarray] = [np.asarray(p, np.float64) for p, _ in clouds]
+    todo = [i for i, (p, _) in enumerate(clouds) if len(p) >= MIN_POISSON_POINTS]
+    if not todo:
+        return out
+    lows = {i: np.asarray(clouds[i][0], np.float64).min(axis=0) for i in todo}
+    extent = max(float(np.ptp(np.asarray(clouds[i][0], np.float64), axis=0).max()) for i in todo)
+    pitch = extent * 1.5 + 8.0 * cell + 2.0  # gaps wide enough that the surfaces do not touch
+    cols = int(np.ceil(np.sqrt(len(todo))))
+    offsets = {i: np.array([(k % cols) * pitch, (k // cols) * pitch, 0.0]) - lows[i] for k, i in enumerate(todo)}
+    pts = np.concatenate([np.asarray(clouds[i][0], np.float64) + offsets[i] for i in todo])
+    nrm = np.concatenate([np.asarray(clouds[i][1], np.float64) for i in todo])
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.normals = o3d.utility.Vector3dVector(nrm)
+    n_threads = int(max(1, min(threads, os.cpu_count() or 1)))
+    depth = depth_for_cell(pts, cell, max_depth)
+    with _native_stderr_silenced():
+        mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=int(depth), n_threads=n_threads)
+    vertices = np.asarray(mesh.vertices)
+    densities = np.asarray(densities)
+    slot = np.floor((vertices[:, :2] + pitch * 0.25) / pitch).astype(np.int64)
+    slot_id = slot[:, 1] * cols + slot[:, 0]
+    for k, i in enumerate(todo):
+        sel = slot_id == k
+        v, d = vertices[sel], densities[sel]
+        if len(v) == 0:
+            continue
+        if density_quantile > 0:
+            v = v[d >= np.quantile(d, density_quantile)]
+        out[i] = v - offsets[i]
+    return out

@@ -31,7 +31,14 @@ import numpy as np
 from datatools.geometry import invert_transform, transform_points
 from labels.aggregate import KeyframeBoxes, ObjectCloud, SceneAggregate, box_pose
 from labels.config import OccConfig
-from labels.densify import depth_for_cell, estimate_normals, poisson_vertices, voxel_downsample
+from labels.densify import (
+    MIN_POISSON_POINTS,
+    depth_for_cell,
+    estimate_normals,
+    poisson_vertices,
+    poisson_vertices_many,
+    voxel_downsample,
+)
 
 __all__ = ["KeyframeSurface", "PlacedObjects", "place_objects", "crop_box", "surfaces", "SceneMeshes",
            "mesh_scene"]
@@ -63,14 +70,15 @@ class PlacedObjects:
     """Object clouds placed at one keyframe's boxes, ego frame.
 
     Attributes:
-        points: ``(P, 3)`` float64 accumulated points.
+        points: ``(P, 3)`` float64 labelled object points.
         classes: ``(P,)`` uint8 box class per point.
-        vertices: ``(Q, 3)`` float64 mesh vertices (default mode; empty otherwise).
+        samples: ``(Q, 3)`` float64 surface samples (default mode: mesh vertices and points; empty
+            when no sample clouds were given).
     """
 
     points: np.ndarray
     classes: np.ndarray
-    vertices: np.ndarray
+    samples: np.ndarray
 
 
 def crop_box(config: OccConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -93,41 +101,42 @@ def _in_enlarged_box(local: np.ndarray, size: np.ndarray, config: OccConfig) -> 
 
 
 def place_objects(aggregate: SceneAggregate, kb: KeyframeBoxes, config: OccConfig,
-                  object_vertices: dict | None = None) -> PlacedObjects:
-    """Place every annotated object's accumulated cloud (and mesh) at its box of one keyframe.
+                  labelled: dict | None = None, samples: dict | None = None) -> PlacedObjects:
+    """Place every annotated object's clouds at its box of one keyframe.
 
-    Following SurroundOcc, a placed cloud is cropped to the enlarged box when it has at least
-    ``min_points_to_crop_object`` points; mesh vertices are always cropped to it.
+    Following SurroundOcc, a placed point cloud is cropped to the enlarged box when it has at least
+    ``min_points_to_crop_object`` points; surface samples (mesh vertices) are always cropped to it.
 
     Args:
         aggregate: the scene's clouds.
         kb: the keyframe and its global boxes.
         config: box enlargement and crop threshold.
-        object_vertices: instance -> ``(Q, 3)`` box-frame vertices (default mode), or None.
+        labelled: instance -> ``(P_i, 3)`` box-frame labelled points (default: every accumulated point).
+        samples: instance -> ``(Q_i, 3)`` box-frame surface samples, or None.
     Returns:
         :class:`PlacedObjects` in the keyframe's ego frame.
     """
     ego_from_global = kb.keyframe.ego_from_global
-    pts, cls, verts = [], [], []
+    pts, cls, smp = [], [], []
     for b, inst in enumerate(kb.boxes.instance):
         obj: ObjectCloud | None = aggregate.objects.get(inst)
         if obj is None:
             continue
         ego_from_box = ego_from_global @ box_pose(kb.boxes.center[b], float(kb.boxes.yaw[b]))
-        local = obj.points.astype(np.float64)
+        local = np.asarray(labelled[inst] if labelled is not None else obj.points, np.float64)
         if len(local) >= config.min_points_to_crop_object:
             local = local[_in_enlarged_box(local, kb.boxes.size[b], config)]
         pts.append(transform_points(ego_from_box, local))
         cls.append(np.full(len(local), obj.label, np.uint8))
-        if object_vertices is not None and inst in object_vertices:
-            v = object_vertices[inst]
+        if samples is not None and inst in samples:
+            v = samples[inst]
             v = v[_in_enlarged_box(v, kb.boxes.size[b], config)]
-            verts.append(transform_points(ego_from_box, v))
+            smp.append(transform_points(ego_from_box, v))
 
     def cat(parts: list[np.ndarray], shape: tuple, dtype) -> np.ndarray:
         return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(shape, dtype)
 
-    return PlacedObjects(cat(pts, (0, 3), np.float64), cat(cls, (0,), np.uint8), cat(verts, (0, 3), np.float64))
+    return PlacedObjects(cat(pts, (0, 3), np.float64), cat(cls, (0,), np.uint8), cat(smp, (0, 3), np.float64))
 
 
 @dataclass(frozen=True)
@@ -135,50 +144,56 @@ class SceneMeshes:
     """The default mode's once-per-scene work.
 
     Attributes:
-        static_vertices: ``(V, 3)`` float32 scene frame: trimmed vertices of the static mesh.
-        static_samples: ``(S, 3)`` float32 scene frame: the downsampled static points.
+        static_samples: ``(S, 3)`` float32 scene frame: trimmed static mesh vertices, and the
+            downsampled static points when ``include_points``.
         static_depth: the octree depth used for the static mesh.
-        object_vertices: instance -> ``(Q, 3)`` float64 box-frame vertices (or points, for objects
-            with fewer than ``min_object_points_to_mesh`` points).
+        object_samples: instance -> ``(Q, 3)`` float64 box-frame mesh vertices (and downsampled
+            points when ``include_points``; only points for objects too small to mesh).
+        object_labelled: instance -> ``(P, 3)`` float64 box-frame downsampled points (labelled).
     """
 
-    static_vertices: np.ndarray
     static_samples: np.ndarray
     static_depth: int
-    object_vertices: dict
+    object_samples: dict
+    object_labelled: dict
 
 
 def mesh_scene(aggregate: SceneAggregate, config: OccConfig) -> SceneMeshes:
     """Mesh the static map once and every object once in its own frame (default mode)."""
     pts, scan = voxel_downsample(aggregate.static_points, config.static_downsample, aggregate.static_scan)
-    if len(pts) >= 16:
+    if len(pts) >= MIN_POISSON_POINTS:
         normals = estimate_normals(pts, aggregate.scan_origins[scan], config.normals_knn)
         depth = depth_for_cell(pts, config.static_cell, config.max_static_depth)
-        static_vertices = poisson_vertices(pts, normals, depth, config.density_quantile,
-                                           config.poisson_threads).astype(np.float32)
+        vertices = poisson_vertices(pts, normals, depth, config.density_quantile, config.poisson_threads)
     else:
-        depth, static_vertices = 0, pts.astype(np.float32)
-    objects = {}
-    for inst, obj in aggregate.objects.items():
+        depth, vertices = 0, np.zeros((0, 3))
+    static = np.concatenate([vertices, pts]) if config.include_points or depth == 0 else vertices
+    insts = list(aggregate.objects)
+    labelled, clouds, meshed = {}, [], []
+    for inst in insts:
+        obj = aggregate.objects[inst]
         opts, oorig = voxel_downsample(obj.points, config.object_downsample, obj.origins)
-        if len(opts) < config.min_object_points_to_mesh:
-            objects[inst] = np.asarray(obj.points, np.float64)
-            continue
-        onormals = estimate_normals(opts, oorig, config.normals_knn)
-        odepth = depth_for_cell(opts, config.object_cell, config.poisson_depth)
-        objects[inst] = poisson_vertices(opts, onormals, odepth, config.density_quantile, config.poisson_threads)
-    return SceneMeshes(static_vertices, pts.astype(np.float32), depth, objects)
+        labelled[inst] = opts.astype(np.float64)
+        if len(opts) >= max(config.min_object_points_to_mesh, MIN_POISSON_POINTS):
+            clouds.append((opts, estimate_normals(opts, oorig, config.normals_knn)))
+            meshed.append(inst)
+    vertices_of = dict(zip(meshed, poisson_vertices_many(clouds, config.object_cell, config.density_quantile,
+                                                         config.poisson_threads)))
+    samples = {}
+    for inst in insts:
+        parts = [vertices_of[inst]] if inst in vertices_of else []
+        if config.include_points or inst not in vertices_of:
+            parts.append(labelled[inst])
+        samples[inst] = np.concatenate(parts)
+    return SceneMeshes(static.astype(np.float32), depth, samples, labelled)
 
 
 def _default_surface(aggregate: SceneAggregate, meshes: SceneMeshes, kb: KeyframeBoxes,
                      config: OccConfig) -> KeyframeSurface:
     ego_from_scene = kb.keyframe.ego_from_global @ invert_transform(aggregate.scene_from_global)
     lo, hi = crop_box(config)
-    placed = place_objects(aggregate, kb, config, meshes.object_vertices)
-    parts = [transform_points(ego_from_scene, meshes.static_vertices), placed.vertices]
-    if config.include_points:
-        parts += [transform_points(ego_from_scene, meshes.static_samples), placed.points]
-    samples = np.concatenate(parts)
+    placed = place_objects(aggregate, kb, config, meshes.object_labelled, meshes.object_samples)
+    samples = np.concatenate([transform_points(ego_from_scene, meshes.static_samples), placed.samples])
     samples = samples[_inside(samples, lo, hi)]
     keep = _inside(placed.points, lo, hi)
     return KeyframeSurface(kb, ego_from_scene, samples, placed.points[keep].astype(np.float32),
