@@ -13,13 +13,14 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 def _register() -> None:
-    from cli import cmd_inspect, cmd_shard, cmd_show, cmd_synth, cmd_verify
+    from cli import cmd_build_occ, cmd_inspect, cmd_shard, cmd_show, cmd_synth, cmd_verify
 
     app.command("synth")(cmd_synth.synth)
     app.command("show")(cmd_show.show)
     app.command("shard")(cmd_shard.shard)
     app.command("verify")(cmd_verify.verify)
     app.command("inspect")(cmd_inspect.inspect)
+    app.command("build-occ")(cmd_build_occ.build_occ)
 
 
 _register()

@@ -1,0 +1,89 @@
+"""`gaussianad-data build-occ`: semantic occupancy labels (and the label groups beside them) for a
+nuScenes-format dataset, one parallel, resumable task per scene."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from datatools.errors import DataError
+
+
+def _scene_list(values: Optional[list[str]]) -> Optional[list[str]]:
+    """``--scenes a --scenes b`` and ``--scenes a,b`` alike -> names, order kept, duplicates dropped."""
+    if not values:
+        return None
+    out: list[str] = []
+    for v in values:
+        for name in (p.strip() for p in v.split(",")):
+            if name and name not in out:
+                out.append(name)
+    return out or None
+
+
+def build_occ(
+    dataroot: Path = typer.Option(..., "--dataroot", help="nuScenes-format dataroot (holds <version>/, samples/, sweeps/)."),
+    version: str = typer.Option(..., "--version", help="Table folder, e.g. v1.0-trainval, v1.0-mini, v1.0-synth."),
+    out: Path = typer.Option(..., "--out", help="Label store to write (created; finished scenes are kept)."),
+    split: Optional[str] = typer.Option(None, "--split", help="Devkit split (train, val, mini_train, ...) or a key "
+                                        "of <version>/splits.json."),
+    scenes: Optional[list[str]] = typer.Option(None, "--scenes", help="Scene names (repeat or comma-separate)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Parallel scene tasks (default: all cores)."),
+    executor: str = typer.Option("process", "--executor", help="process (local pool) or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (default: start a "
+                                              "local one)."),
+    mode: str = typer.Option("default", "--mode", help="default (mesh once per scene) or faithful (SurroundOcc's "
+                             "Poisson per keyframe)."),
+    export: Optional[list[str]] = typer.Option(None, "--export", help="Extra output format: surroundocc."),
+    strict: bool = typer.Option(False, "--strict", help="Exit non-zero when any problem is met."),
+    semantic_max_distance: Optional[float] = typer.Option(None, "--semantic-max-distance",
+                                                          help="Cap (m) of the nearest-labelled-point rule "
+                                                          "(default 1.0); farther voxels are ignore (0)."),
+    keyframe_limit: Optional[int] = typer.Option(None, "--keyframe-limit", help="Only the first N keyframes of "
+                                                 "each scene (quick looks)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over keyframes."),
+) -> None:
+    """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
+    from labels.build import build_occ as run
+    from labels.config import MODES, OccConfig
+    from labels.executors import EXECUTORS
+    from labels.scene_task import EXPORTS
+
+    if not dataroot.is_dir():
+        raise typer.BadParameter(f"dataroot {dataroot} is not a folder", param_hint="--dataroot")
+    if out.exists() and not out.is_dir():
+        raise typer.BadParameter(f"{out} exists and is not a folder", param_hint="--out")
+    if mode not in MODES:
+        raise typer.BadParameter(f"expected one of {', '.join(MODES)}, got {mode!r}", param_hint="--mode")
+    if executor not in EXECUTORS:
+        raise typer.BadParameter(f"expected one of {', '.join(EXECUTORS)}, got {executor!r}", param_hint="--executor")
+    if ray_address and executor != "ray":
+        raise typer.BadParameter("--ray-address needs --executor ray", param_hint="--ray-address")
+    exports = tuple(export or ())
+    bad = [e for e in exports if e not in EXPORTS]
+    if bad:
+        raise typer.BadParameter(f"unknown export {bad[0]!r}; known: {', '.join(EXPORTS)}", param_hint="--export")
+    if workers is not None and workers < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--workers")
+    if keyframe_limit is not None and keyframe_limit < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--keyframe-limit")
+    changes: dict = {"mode": mode}
+    if semantic_max_distance is not None:
+        changes["semantic_max_distance"] = semantic_max_distance
+    try:
+        config = dataclasses.replace(OccConfig(), **changes)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    try:
+        summary = run(config, dataroot, version, out, split=split, scenes=_scene_list(scenes), workers=workers,
+                      executor=executor, ray_address=ray_address, strict=strict, exports=exports,
+                      keyframe_limit=keyframe_limit, progress=progress)
+    except (DataError, RuntimeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=1) from None
+    typer.echo(str(summary))
+    if not summary.ok:
+        raise typer.Exit(code=1)
