@@ -36,6 +36,8 @@ def show(
     elevation: float = typer.Option(40.0, "--elevation", help="3D view: camera elevation, degrees."),
     extent_3d: Optional[float] = typer.Option(None, "--extent-3d", min=1.0,
                                               help="3D view: only |x|, |y| <= this many metres (default: whole grid)."),
+    only: str = typer.Option("", "--only", help="Comma-separated pictures to make (bev, bev_lidar, occupancy_3d, "
+                             "cameras_occupancy, cameras_boxes, cameras_lidar, future, visibility, flow); default all."),
 ) -> None:
     """Write PNG pictures of one sample: BEV with legend, 3D voxels, cameras with projections, future, masks, flow."""
     sources = [name for name, value in (("--labels", labels), ("--shards", shards)) if value is not None]
@@ -46,6 +48,13 @@ def show(
                                  "or --dataroot D --version V [--sample T]")
     if index is not None and shards is None:
         raise typer.BadParameter("--index goes with --shards")
+    from datatools.viz.show import PICTURE_NAMES
+
+    wanted = tuple(n.strip().removesuffix(".png") for n in only.split(",") if n.strip())
+    bad = [n for n in wanted if f"{n}.png" not in PICTURE_NAMES]
+    if bad:
+        raise typer.BadParameter(f"--only: unknown picture(s) {', '.join(bad)}; known: "
+                                 f"{', '.join(n[:-4] for n in PICTURE_NAMES)}")
     for name, path in (("--labels", labels), ("--shards", shards), ("--dataroot", dataroot)):
         if path is not None and not path.exists():
             raise typer.BadParameter(f"{name} {path} does not exist")
@@ -55,7 +64,7 @@ def show(
         result = render_sample(viz, out, ShowOptions(camera_width=camera_width, max_width=max_width,
                                                      palette_colors=palette_colors, azimuth_deg=azimuth,
                                                      elevation_deg=elevation, hide_3d=tuple(hide_3d),
-                                                     extent_3d=extent_3d))
+                                                     extent_3d=extent_3d, only=wanted))
     except DataError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

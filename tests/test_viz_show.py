@@ -119,6 +119,12 @@ def test_label_store_alone_and_small_palette_pictures(label_store, tmp_path):
     with open(tmp_path / "bev.png", "rb") as f:
         header = f.read(26)
     assert header[24:26] == bytes([8, 3])             # 8-bit palette PNG
+    only = tmp_path / "only"
+    r = _run(["--labels", str(label_store), "--out", str(only), "--only", "bev,flow"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in only.iterdir()) == ["bev.png", "flow.png"]
+    r = _run(["--labels", str(label_store), "--out", str(only), "--only", "bev,birdseye"])
+    assert r.exit_code != 0 and "birdseye" in r.output
 
 
 def test_bad_input_names_the_file(label_store, tmp_path):

@@ -17,7 +17,13 @@ from datatools.viz.image_io import resize_to_width, write_png
 from datatools.viz.sample import VizSample
 from datatools.viz.voxels3d import OrthoCamera, render_voxels_3d
 
-__all__ = ["ShowOptions", "Picture", "ShowResult", "render_sample"]
+__all__ = ["PICTURE_NAMES", "ShowOptions", "Picture", "ShowResult", "render_sample"]
+
+PICTURE_NAMES: tuple[str, ...] = (
+    "bev.png", "bev_lidar.png", "occupancy_3d.png", "cameras_occupancy.png", "cameras_boxes.png",
+    "cameras_lidar.png", "future.png", "visibility.png", "flow.png",
+)
+"""Every picture :func:`render_sample` can write, in the order it writes them."""
 
 
 @dataclass(frozen=True)
@@ -32,6 +38,8 @@ class ShowOptions:
         hide_3d: occupancy ids left out of the 3D view (e.g. ``(11,)``: the road).
         extent_3d: the 3D view shows only ``|x|, |y| <=`` this many metres (None: the whole grid).
         shade_height: darken lower voxels in the BEV to show relief.
+        only: picture names (``bev``, ``occupancy_3d``, ...; see :func:`render_sample`) to make;
+            empty: all of them.
     """
 
     camera_width: int = 533
@@ -42,6 +50,7 @@ class ShowOptions:
     hide_3d: tuple[int, ...] = ()
     extent_3d: Optional[float] = None
     shade_height: bool = False
+    only: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -86,7 +95,13 @@ def render_sample(sample: VizSample, out_dir: Path | str, options: ShowOptions =
     jobs: list[tuple[str, str, object]] = []
     skipped: list[tuple[str, str]] = []
 
+    unknown = [n for n in options.only if f"{n}.png" not in PICTURE_NAMES]
+    if unknown:
+        raise ValueError(f"unknown picture name(s) {unknown}; known: {', '.join(n[:-4] for n in PICTURE_NAMES)}")
+
     def job(name: str, description: str, fn, reason_if_missing: str | None) -> None:
+        if options.only and name[:-4] not in options.only:
+            return
         if reason_if_missing is None:
             jobs.append((name, description, fn))
         else:
