@@ -200,6 +200,8 @@ def draw_ego(img: np.ndarray, view: BevView, ego: Optional[EgoMotion], origin: O
         text = f"command: {COMMAND_NAMES[ego.command]}"
     else:
         text = "command: unknown"
+    if not valid.any():
+        text += " (no valid future waypoint)"
     u0, v0 = view.plot_origin
     put_text(img, text, (u0 + 8, v0 + 20), FUTURE_COLOR, scale=0.5)
 
