@@ -111,24 +111,22 @@ def depth_for_cell(points: np.ndarray, cell: float, max_depth: int, scale: float
     return int(min(max(depth, 1), max_depth))
 
 
-def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, density_quantile: float,
-                     threads: int = 1) -> np.ndarray:
-    """Screened Poisson surface of oriented points; the vertices of its well-supported part.
+def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Screened Poisson surface of oriented points: its vertices and their densities.
 
     Args:
         points: ``(N, 3)`` metres.
         normals: ``(N, 3)`` unit normals, oriented.
         depth: octree depth.
-        density_quantile: vertices with density below this quantile of all vertex densities are
-            dropped (low density = far from any sample: Poisson's closing surfaces).
         threads: Poisson threads (capped at the core count: more crashes open3d).
     Returns:
-        ``(V, 3)`` float64 vertices, same frame. Fewer than :data:`MIN_POISSON_POINTS` points are
-        returned as they are.
+        ``(vertices (V, 3) float64, densities (V,) float64)``, same frame; a density is the octree
+        depth of the samples supporting the vertex (low = far from any sample). Fewer than
+        :data:`MIN_POISSON_POINTS` points come back as they are, with infinite density.
     """
     points = np.asarray(points, np.float64)
     if len(points) < MIN_POISSON_POINTS:
-        return points.copy()
+        return points.copy(), np.full(len(points), np.inf)
     o3d = _o3d()
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
@@ -137,12 +135,32 @@ def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, densit
         mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=int(depth), n_threads=n_threads)
     vertices = np.asarray(mesh.vertices)
-    densities = np.asarray(densities)
     if len(vertices) == 0:
-        return points.copy()
-    if density_quantile > 0:
-        vertices = vertices[densities >= np.quantile(densities, density_quantile)]
-    return vertices
+        return points.copy(), np.full(len(points), np.inf)
+    return vertices, np.asarray(densities)
+
+
+def density_trim(densities: np.ndarray, density_quantile: float) -> np.ndarray:
+    """``(V,)`` bool: vertices kept by SurroundOcc's trim (density at or above the quantile)."""
+    densities = np.asarray(densities)
+    if density_quantile <= 0 or len(densities) == 0:
+        return np.ones(len(densities), bool)
+    return densities >= np.quantile(densities, density_quantile)
+
+
+def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, density_quantile: float,
+                     threads: int = 1) -> np.ndarray:
+    """The vertices of the well-supported part of :func:`poisson_mesh`'s surface.
+
+    Args:
+        points, normals, depth, threads: as :func:`poisson_mesh`.
+        density_quantile: vertices with density below this quantile of all vertex densities are
+            dropped (Poisson's closing surfaces far from any sample).
+    Returns:
+        ``(V, 3)`` float64 vertices, same frame (the points themselves when there are too few).
+    """
+    vertices, densities = poisson_mesh(points, normals, depth, threads)
+    return vertices[density_trim(densities, density_quantile)]
 
 
 def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: float, density_quantile: float,

@@ -33,8 +33,10 @@ from labels.aggregate import KeyframeBoxes, ObjectCloud, SceneAggregate, box_pos
 from labels.config import OccConfig
 from labels.densify import (
     MIN_POISSON_POINTS,
+    density_trim,
     depth_for_cell,
     estimate_normals,
+    poisson_mesh,
     poisson_vertices,
     poisson_vertices_many,
     voxel_downsample,
@@ -144,15 +146,19 @@ class SceneMeshes:
     """The default mode's once-per-scene work.
 
     Attributes:
-        static_samples: ``(S, 3)`` float32 scene frame: trimmed static mesh vertices, and the
-            downsampled static points when ``include_points``.
+        static_vertices: ``(V, 3)`` float32 scene frame: the static mesh's vertices (untrimmed).
+        static_densities: ``(V,)`` float32 their Poisson densities (trimmed per keyframe).
+        static_points: ``(S, 3)`` float32 scene frame: the downsampled static points when
+            ``include_points`` (else empty).
         static_depth: the octree depth used for the static mesh.
         object_samples: instance -> ``(Q, 3)`` float64 box-frame mesh vertices (and downsampled
             points when ``include_points``; only points for objects too small to mesh).
         object_labelled: instance -> ``(P, 3)`` float64 box-frame downsampled points (labelled).
     """
 
-    static_samples: np.ndarray
+    static_vertices: np.ndarray
+    static_densities: np.ndarray
+    static_points: np.ndarray
     static_depth: int
     object_samples: dict
     object_labelled: dict
@@ -164,10 +170,10 @@ def mesh_scene(aggregate: SceneAggregate, config: OccConfig) -> SceneMeshes:
     if len(pts) >= MIN_POISSON_POINTS:
         normals = estimate_normals(pts, aggregate.scan_origins[scan], config.normals_knn)
         depth = depth_for_cell(pts, config.static_cell, config.max_static_depth)
-        vertices = poisson_vertices(pts, normals, depth, config.density_quantile, config.poisson_threads)
+        vertices, densities = poisson_mesh(pts, normals, depth, config.poisson_threads)
     else:
-        depth, vertices = 0, np.zeros((0, 3))
-    static = np.concatenate([vertices, pts]) if config.include_points or depth == 0 else vertices
+        depth, vertices, densities = 0, pts, np.full(len(pts), np.inf)
+    points = pts if config.include_points and depth else np.zeros((0, 3), np.float32)
     insts = list(aggregate.objects)
     labelled, clouds, meshed = {}, [], []
     for inst in insts:
@@ -185,7 +191,8 @@ def mesh_scene(aggregate: SceneAggregate, config: OccConfig) -> SceneMeshes:
         if config.include_points or inst not in vertices_of:
             parts.append(labelled[inst])
         samples[inst] = np.concatenate(parts)
-    return SceneMeshes(static.astype(np.float32), depth, samples, labelled)
+    return SceneMeshes(vertices.astype(np.float32), densities.astype(np.float32), points.astype(np.float32), depth,
+                       samples, labelled)
 
 
 def _default_surface(aggregate: SceneAggregate, meshes: SceneMeshes, kb: KeyframeBoxes,
@@ -193,7 +200,13 @@ def _default_surface(aggregate: SceneAggregate, meshes: SceneMeshes, kb: Keyfram
     ego_from_scene = kb.keyframe.ego_from_global @ invert_transform(aggregate.scene_from_global)
     lo, hi = crop_box(config)
     placed = place_objects(aggregate, kb, config, meshes.object_labelled, meshes.object_samples)
-    samples = np.concatenate([transform_points(ego_from_scene, meshes.static_samples), placed.samples])
+    vertices = transform_points(ego_from_scene, meshes.static_vertices)
+    inside = _inside(vertices, lo, hi)
+    vertices, densities = vertices[inside], meshes.static_densities[inside]
+    # SurroundOcc trims the lowest-density vertices of each keyframe's own mesh; the same quantile
+    # over the shared mesh's vertices inside this keyframe's crop keeps that meaning.
+    vertices = vertices[density_trim(densities, config.density_quantile)]
+    samples = np.concatenate([vertices, transform_points(ego_from_scene, meshes.static_points), placed.samples])
     samples = samples[_inside(samples, lo, hi)]
     keep = _inside(placed.points, lo, hi)
     return KeyframeSurface(kb, ego_from_scene, samples, placed.points[keep].astype(np.float32),
