@@ -13,7 +13,7 @@ import typer
 from typer.testing import CliRunner
 
 from cli.cmd_show import show
-from datatools.boxes import points_in_boxes
+from datatools.boxes import box_corners, points_in_boxes
 from datatools.classes import OCC_EMPTY
 from datatools.grid import DEFAULT_GRID
 from datatools.nuscenes_source import NuScenesSource
@@ -188,3 +188,43 @@ def test_missing_or_corrupt_image_names_the_file(keyframe_root, tmp_path):
     front.unlink()
     r = _run(["--dataroot", str(root), "--version", "v1.0-mini", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and front.name in r.output and "missing" in r.output
+
+
+@pytest.mark.slow
+def test_build_occ_labels_of_the_real_keyframe_line_up_with_its_boxes(keyframe_root, tmp_path):
+    """The whole chain: build-occ's store -> show -> the car-coloured pixels of the BEV lie in the
+    real cars' footprints (labels, boxes and picture agree on frame, orientation and scale)."""
+    from datatools.classes import OCC_COLORS
+    from datatools.viz.bev_view import BevView
+    from datatools.viz.legend import TITLE_HEIGHT
+    from labels.build import build_occ
+    from labels.config import OccConfig
+
+    store = tmp_path / "labels"
+    build_occ(OccConfig(), keyframe_root, "v1.0-mini", store, workers=1, progress=False)
+    out = tmp_path / "o"
+    r = _run(["--labels", str(store), "--sample", _TOKEN, "--dataroot", str(keyframe_root), "--version", "v1.0-mini",
+              "--out", str(out), "--only", "occupancy_3d,cameras_occupancy"])
+    assert r.exit_code == 0, r.output
+    assert (out / "occupancy_3d.png").is_file() and (out / "cameras_occupancy.png").is_file()
+    # The BEV without the boxes drawn (they are outlined in their class colour): only the voxels are car blue.
+    for f in (store / _SCENE / _TOKEN).glob("agents.npz"):
+        f.unlink()
+    assert _run(["--labels", str(store), "--sample", _TOKEN, "--out", str(out), "--only", "bev"]).exit_code == 0
+    bev = cv2.cvtColor(cv2.imread(str(out / "bev.png")), cv2.COLOR_BGR2RGB)[TITLE_HEIGHT:]
+    car_px = (bev == OCC_COLORS[4]).all(axis=2)
+    car_px[:, 860:] = False                               # the legend's car swatch
+    src = NuScenesSource(keyframe_root, "v1.0-mini")
+    boxes = src.annotations(src.keyframe(_TOKEN).lidar, "ego").boxes
+    cars = boxes[np.flatnonzero(boxes.label == 4)]
+    assert len(cars) == 2
+    view = BevView.for_grid(DEFAULT_GRID)
+    grown = cars.size.copy()
+    grown[:, :2] += 1.0                                   # 0.5 m margin: voxels overhang the box edges
+    footprints = np.zeros(car_px.shape, np.uint8)
+    for corners in box_corners(cars.center, grown, cars.yaw)[:, :4, :2]:
+        cv2.fillPoly(footprints, [np.round(view.to_pixel(corners)).astype(np.int32)], 1)
+        inside_this = np.zeros_like(footprints)
+        cv2.fillPoly(inside_this, [np.round(view.to_pixel(corners)).astype(np.int32)], 1)
+        assert (car_px & inside_this.astype(bool)).sum() >= 100      # each car shows (>= 6 voxels)
+    assert (car_px & ~footprints.astype(bool)).sum() <= 0.05 * car_px.sum()
