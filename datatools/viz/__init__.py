@@ -14,5 +14,9 @@ Modules: :mod:`palette` (colour tables), :mod:`legend` (legends, titles, panel l
 points seen from above), :mod:`voxels3d` (oblique shaded voxel render), :mod:`cameras` (projection
 into the six images), :mod:`future` (future occupancy, visibility masks, flow), :mod:`compare`
 (prediction versus truth), :mod:`sample` (what a picture is made from), :mod:`show` (all pictures of
-one sample), :mod:`inputs` (reading samples from a dataroot or a label store).
+one sample), :mod:`inputs` (reading samples from a dataroot or a label store), :mod:`image_io`
+(PNG writing, with palette PNGs for documentation).
+
+The 3D view is a numpy painter's-algorithm renderer (see :mod:`voxels3d` for why not open3d or
+matplotlib).
 """
