@@ -166,8 +166,8 @@ class DeformableCrossAttention(nn.Module):
         acc = acc.reshape(bc, d, nmax).transpose(1, 2)                                 # (BC, nmax, D)
         sample_b = torch.arange(b, device=q.device).repeat_interleave(cams)[:, None]
         target = sample_b * n + torch.div(order, p, rounding_mode="floor")
-        out = features.new_zeros(b * n, d).index_add_(0, target.reshape(-1), acc.reshape(-1, d))
-        return self.dropout(self.output_proj(out.reshape(b, n, d)))
+        out = acc.new_zeros(b * n, d).index_add_(0, target.reshape(-1), acc.reshape(-1, d))
+        return self.dropout(self.output_proj(out.reshape(b, n, d).to(features.dtype)))
 
 
 class GaussianRefinement(nn.Module):

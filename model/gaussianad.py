@@ -114,6 +114,21 @@ class GaussianAD(nn.Module):
                 gs = replace(gs, features=self.temporal_norm(gs.features + fused))
         return gs
 
+    @torch.no_grad()
+    def future_reference(self, images: Tensor, img_from_ego: Tensor, valid: Tensor) -> FutureReference:
+        """Encode future observations into the reference Gaussians r̂ of the ``J_re`` term.
+
+        Args:
+            images: ``(B, F, C, 3, H, W)`` the future keyframes' images (normalised like the batch's).
+            img_from_ego: ``(B, F, C, 4, 4)`` their projections from their own ego frames.
+            valid: ``(B, F)`` bool, which future keyframes exist.
+        Returns:
+            A :class:`FutureReference` (each step in its own ego frame, no history, no gradient).
+        """
+        steps = images.shape[1]
+        sets = tuple(self.encode(images[:, k], img_from_ego[:, k], ()).detach() for k in range(steps))
+        return FutureReference(sets, valid.to(torch.bool))
+
     def forward(self, batch: Batch, prev_state: TemporalState | None = None) -> ModelOutput:
         m = self.cfg.model
         b = batch.batch_size

@@ -89,13 +89,15 @@ def _splat_impl(means: Tensor, precisions: Tensor, covariances: Tensor, opacitie
                 grid: GridSpec, cutoff_sigma: float, max_radius: int, chunk_pairs: int) -> Tensor:
     b, n, _ = means.shape
     c = values.shape[-1]
-    dtype = values.dtype
-    centre, radius = gaussian_boxes(means, covariances, grid, cutoff_sigma, max_radius)
+    # Fields are accumulated in at least float32 (half-precision sums over many Gaussians drift, and
+    # autocast may hand us fp16 means).
+    dtype = torch.promote_types(values.dtype, torch.float32)
+    centre, radius = gaussian_boxes(means.to(dtype), covariances.to(dtype), grid, cutoff_sigma, max_radius)
     num_vox = grid.num_voxels
     batch_offset = (torch.arange(b, device=means.device, dtype=torch.int64) * num_vox)[:, None].expand(b, n)
     out = _SplatFunction.apply(
         means.reshape(b * n, 3).to(dtype), precisions.reshape(b * n, 3, 3).to(dtype),
-        opacities.reshape(b * n).to(dtype), values.reshape(b * n, c),
+        opacities.reshape(b * n).to(dtype), values.reshape(b * n, c).to(dtype),
         centre.reshape(b * n, 3), radius.reshape(b * n, 3), batch_offset.reshape(b * n),
         grid, float(cutoff_sigma) ** 2, int(chunk_pairs), b * num_vox,
     )

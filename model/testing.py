@@ -5,7 +5,7 @@ Each sample is a simple world seen from an ego car driving along +x: a flat grou
 pedestrians with constant velocities. Everything is derived from that one world so the fields
 agree: occupancy (below-ground voxels are 0 ignore, free space 17), a camera mask (the 80 m square
 around the ego), box flow, future occupancy in each future ego frame with its pose, boxes and agent
-futures, lane dividers / road boundaries / a pedestrian crossing (closed polygon), ego future
+futures, some of the lane dividers and road boundaries and a pedestrian crossing (closed polygon), ego future
 and history, the driving command, six cameras in the nuScenes layout. Images are fixed noise (the
 model can only learn the scene through its parameters, which is what overfitting needs).
 """
@@ -159,10 +159,12 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
         polys = np.zeros((mmax, npts, 2))
         plabels = np.full(mmax, -1)
         xs = np.linspace(-30.0, 30.0, npts)
-        for j, (yy, lab) in enumerate(((0.0, 0), (3.5, 0), (-3.5, 0), (7.0, 2), (-7.0, 2))):
+        n_lines = int(rng.integers(3, 6))      # centre divider, lane dividers, boundaries: a varying subset
+        for j, (yy, lab) in enumerate(((0.0, 0), (7.0, 2), (-7.0, 2), (3.5, 0), (-3.5, 0))[:n_lines]):
             polys[j] = np.stack([xs, np.full(npts, yy)], axis=1)
             plabels[j] = lab
-        perimeter = np.array([[12, -7], [16, -7], [16, 7], [12, 7], [12, -7]], dtype=np.float64)
+        x0 = float(rng.uniform(-20.0, 16.0))
+        perimeter = np.array([[x0, -7], [x0 + 4, -7], [x0 + 4, 7], [x0, 7], [x0, -7]], dtype=np.float64)
         seg = np.linspace(0, 4, npts)
         a = np.floor(np.minimum(seg, 3.999)).astype(int)
         polys[5] = perimeter[a] + (seg - a)[:, None] * (perimeter[a + 1] - perimeter[a])
