@@ -16,12 +16,16 @@ before and after augmentation (the tests check this with drawn box corners).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import cv2
 import numpy as np
+import torch
+
+_AREA_BELOW = 2.0 / 3.0  # downscale factors below this are area-averaged first (bilinear would alias)
 
 __all__ = ["ImageAug", "resize_affine", "crop_affine", "flip_affine", "sample_image_aug", "centre_image_aug", "apply_image_aug",
-           "fit_scale", "projection_from"]
+           "warp_images", "fit_scale", "projection_from"]
 
 
 @dataclass(frozen=True)
@@ -97,19 +101,61 @@ def centre_image_aug(in_size: tuple[int, int], out_size: tuple[int, int]) -> Ima
     return ImageAug((rw, rh), ((rw - out_size[0]) // 2, rh - out_size[1]), out_size, False)
 
 
-def apply_image_aug(image: np.ndarray, aug: ImageAug) -> np.ndarray:
-    """Apply ``aug`` to an ``(H, W, 3)`` uint8 image; returns ``(out_h, out_w, 3)`` uint8."""
+def apply_image_aug(image: np.ndarray, aug: ImageAug, out: Optional[np.ndarray] = None) -> np.ndarray:
+    """Apply ``aug`` to an ``(H, W, 3)`` uint8 image.
+
+    One ``cv2.warpAffine`` with the pixel map (bilinear, zero outside the image) does the resize,
+    crop and flip in a single pass; a strong downscale (below 2/3) first shrinks with area averaging
+    so that it does not alias.
+
+    Args:
+        image: ``(H, W, 3)`` uint8.
+        aug: the augmentation.
+        out: optional ``(out_h, out_w, 3)`` uint8 C-contiguous destination (written in place).
+    Returns:
+        ``(out_h, out_w, 3)`` uint8 (``out`` when given).
+    """
     h, w = image.shape[:2]
-    interp = cv2.INTER_AREA if aug.resized[0] < w else cv2.INTER_LINEAR
-    resized = image if (w, h) == aug.resized else cv2.resize(image, aug.resized, interpolation=interp)
     ow, oh = aug.out_size
-    x0, y0 = aug.crop
-    out = np.zeros((oh, ow, image.shape[2]), dtype=image.dtype)
-    sx0, sy0 = max(x0, 0), max(y0, 0)
-    sx1, sy1 = min(x0 + ow, aug.resized[0]), min(y0 + oh, aug.resized[1])
-    if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = resized[sy0:sy1, sx0:sx1]
-    return np.ascontiguousarray(out[:, ::-1]) if aug.flip else out
+    if out is None:
+        out = np.empty((oh, ow, image.shape[2]), dtype=image.dtype)
+    src, in_size = image, (w, h)
+    if aug.resized[0] < _AREA_BELOW * w:
+        src = cv2.resize(image, aug.resized, interpolation=cv2.INTER_AREA)
+        in_size = aug.resized
+        a = ImageAug(aug.resized, aug.crop, aug.out_size, aug.flip).affine(in_size)
+    else:
+        a = aug.affine(in_size)
+    cv2.warpAffine(src, a[:2], (ow, oh), dst=out, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                   borderValue=0)
+    return out
+
+
+def warp_images(images: torch.Tensor, affines: torch.Tensor, out_size: tuple[int, int]) -> torch.Tensor:
+    """Apply per-image pixel maps on the device: the same result as :func:`apply_image_aug`'s warp.
+
+    Bilinear sampling with zeros outside the source, in the pixel-centre convention of this module
+    (``grid_sample`` with ``align_corners=False``), so it runs wherever the batch lives (a GPU does
+    the resize / crop / flip of a whole batch in well under a millisecond).
+
+    Args:
+        images: ``(N, K, H, W)`` float source images (any channel count ``K``).
+        affines: ``(N, 3, 3)`` maps from source pixels to output pixels (:meth:`ImageAug.affine`).
+        out_size: ``(out_h, out_w)``.
+    Returns:
+        ``(N, K, out_h, out_w)``, same dtype and device as ``images``.
+    """
+    n, _, h, w = images.shape
+    oh, ow = out_size
+    inv = torch.linalg.inv(affines.to(torch.float64))
+    v, u = torch.meshgrid(torch.arange(oh, dtype=torch.float64, device=images.device),
+                          torch.arange(ow, dtype=torch.float64, device=images.device), indexing="ij")
+    dst = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(1, -1, 3)
+    src = dst @ inv.transpose(1, 2)  # (N, oh*ow, 3) source pixel coordinates
+    gx = (2.0 * src[..., 0] + 1.0) / w - 1.0
+    gy = (2.0 * src[..., 1] + 1.0) / h - 1.0
+    grid = torch.stack([gx, gy], dim=-1).reshape(n, oh, ow, 2).to(images.dtype)
+    return torch.nn.functional.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 def projection_from(intrinsics: np.ndarray, ego_from_cam: np.ndarray) -> np.ndarray:

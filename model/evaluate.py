@@ -37,7 +37,7 @@ from model.checkpoint import load_checkpoint
 from model.config import GaussianADConfig, config_from_dict
 from model.gaussianad import build_model
 from model.label_pool import pool_factor
-from model.loader import DataSource, collate, prepare_sample
+from model.loader import DataSource
 from model.metrics.detection import (
     DetectionPrediction,
     DetectionResult,
@@ -48,6 +48,7 @@ from model.metrics.forecasting import ForecastAccumulator
 from model.metrics.map_ap import MapAPAccumulator
 from model.metrics.occupancy import OccupancyAccumulator
 from model.metrics.planning import BevGrid, PlanningAccumulator, future_obstacles
+from model.packed import pack_samples
 from model.temporal import TemporalState
 from shards.reader import open_shards
 
@@ -184,8 +185,8 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
         for sample in open_shards(list(cfg.data.urls)):
             if cfg.max_samples is not None and n >= cfg.max_samples:
                 break
-            ts = prepare_sample(sample, image_size, None, sequential=sequential, grid=label_grid)
-            batch: Batch = collate([ts]).to(device)
+            packed = pack_samples([sample], image_size, None, sequential=sequential, grid=label_grid)
+            batch: Batch = packed.to(device)
             out = model(batch, state if sequential else None)
             state = out.state
             sup = sample.supervision
@@ -201,18 +202,20 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
                     ag = sample.agents
                     obstacles = future_obstacles(ag.boxes, ag.det_label, ag.future, ag.future_valid.astype(bool),
                                                  planning.bev)
-                planning.add(out.waypoints[0].cpu().numpy(), ts.ego_future, ts.ego_future_mask, obstacles)
+                planning.add(out.waypoints[0].cpu().numpy(), packed.ego_future[0].numpy(),
+                             packed.ego_future_mask[0].numpy(), obstacles)
             if sup.occupancy:
                 counts["occupancy"] += 1
                 pred = upsample_labels(out.occupancy[0].cpu().numpy(), label_grid.shape)
-                occ_all.add(pred, ts.occ_semantics)
+                gt = packed.occ_semantics[0].numpy()
+                occ_all.add(pred, gt)
                 if sup.mask_camera:
                     counts["camera_mask"] += 1
-                    occ_cam.add(pred, ts.occ_semantics, ts.mask_camera)
+                    occ_cam.add(pred, gt, packed.mask_camera[0].numpy())
             if sup.future_occupancy and out.future_occupancy is not None:
                 counts["future_occupancy"] += 1
                 fut = upsample_labels(out.future_occupancy[0].cpu().numpy(), label_grid.shape)
-                forecast.add(fut, ts.future_semantics, ts.future_valid)
+                forecast.add(fut, packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
             if sup.detection:
                 counts["detection"] += 1
                 b = out.boxes

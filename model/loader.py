@@ -1,4 +1,4 @@
-"""The streaming training pipeline: webdataset shards -> typed, pinned :class:`model.batch.Batch`.
+"""The streaming training pipeline: webdataset shards -> pinned batches -> :class:`model.batch.Batch` on the device.
 
 Two modes, both infinite streams (the trainer runs for a step budget, so every DDP rank takes the
 same number of steps whatever the shard sizes):
@@ -9,13 +9,14 @@ same number of steps whatever the shard sizes):
       -> resampled with replacement (seeded) -> tar samples -> shuffle buffer (seeded)
       -> [skip: resume replay, before any decoding] -> decode_sample -> OpenCV JPEG decode (DCT-reduced
          when the model input is small) -> resize / crop / flip with intrinsics and projections updated
-      -> collate into a Batch (in the worker) -> pinned memory (DataLoader pin thread)
+      -> pack into a PackedBatch (in the worker; uint8 images and grids, see model.packed)
+      -> pinned memory (DataLoader pin thread) -> .to(device, non_blocking=True) expands it into a Batch
 
 **Scene-sequential** (``scene_sequential``): each batch slot of each rank is its own stream that
 reads whole shards in order, so it walks every scene keyframe by keyframe, as the temporal encoder
 needs; shard order is reshuffled (seeded) each pass. Workers own disjoint slots and yield single
-samples in a fixed round-robin, the training process collates them, so slot ``b`` of every batch is
-always the same stream.
+one-sample packed batches in a fixed round-robin, the training process joins them, so slot ``b`` of
+every batch is always the same stream.
 
 When there are fewer shards than stream slots (ranks x workers, or ranks x batch slots), the shard
 list is repeated so that no slot is empty (an empty slot would hang DDP); slots then share shards.
@@ -40,38 +41,16 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datatools.errors import DataError
 from datatools.grid import DEFAULT_GRID, GridSpec
-from datatools.records import CAMERA_CHANNELS
-from datatools.supervision import SUPERVISION_FLAGS
-from model.augment import (
-    ImageAug,
-    apply_image_aug,
-    centre_image_aug,
-    projection_from,
-    resize_affine,
-    sample_image_aug,
-)
-from model.batch import Batch, Supervision
+from model.packed import PackedBatch, concat_packed, pack_samples
 from shards.manifest import MANIFEST_JSON, ShardManifest
-from shards.reader import REDUCE_FLAGS, decode_images, decode_sample
-from shards.sample import ShardSample
+from shards.reader import decode_sample
 from shards.schema import SUPPORTED_SCHEMA_VERSIONS
 
-__all__ = ["StreamConfig", "TrainSample", "ShardStream", "prepare_sample", "collate", "build_loader",
-           "choose_reduce", "slot_shards", "DataSource", "resolve_data_source", "IMAGENET_MEAN", "IMAGENET_STD",
-           "NUM_FUTURE"]
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32) * 255.0
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32) * 255.0
-NUM_FUTURE = 6
-_HISTORY = 4
-_MAP_POINTS = 20
-_FLOW_DT = 0.5  # the label store's flow is metres per keyframe interval (0.5 s); the batch wants m/s
-
+__all__ = ["StreamConfig", "ShardStream", "build_loader", "slot_shards", "DataSource", "resolve_data_source"]
 
 @dataclass(frozen=True)
 class StreamConfig:
@@ -124,39 +103,6 @@ class StreamConfig:
         if not self.scene_sequential or self.num_workers <= 1:
             return self.num_workers
         return max(w for w in range(1, self.num_workers + 1) if self.batch_size % w == 0)
-
-
-@dataclass(frozen=True)
-class TrainSample:
-    """One sample ready to collate: the Batch fields without the batch axis (numpy), see :mod:`model.batch`."""
-
-    images: np.ndarray
-    img_from_ego: np.ndarray
-    intrinsics: np.ndarray
-    ego_from_cam: np.ndarray
-    prev_ego_from_ego: np.ndarray
-    is_first: bool
-    occ_semantics: np.ndarray
-    mask_camera: np.ndarray
-    flow: np.ndarray
-    future_semantics: np.ndarray
-    future_valid: np.ndarray
-    future_ego_from_ego: np.ndarray
-    gt_boxes: np.ndarray
-    gt_velocity: np.ndarray
-    gt_labels: np.ndarray
-    gt_future: np.ndarray
-    gt_future_mask: np.ndarray
-    map_polylines: np.ndarray
-    map_labels: np.ndarray
-    ego_future: np.ndarray
-    ego_future_mask: np.ndarray
-    ego_history: np.ndarray
-    ego_history_mask: np.ndarray
-    command: int
-    supervision: tuple[bool, ...]
-    token: str
-    scene: str
 
 
 @dataclass(frozen=True)
@@ -242,157 +188,6 @@ def _first_schema_version(urls: Sequence[str]) -> int:
     raise DataError("shard holds no sample", urls[0], kind="corrupt_shard")
 
 
-def choose_reduce(in_width: int, out_width: int, max_scale: float) -> int:
-    """Largest JPEG DCT reduction (1, 2, 4, 8) that still leaves at least the pixels the resize needs.
-
-    Args:
-        in_width: stored JPEG width, pixels.
-        out_width: model input width, pixels.
-        max_scale: the largest augmentation factor relative to fitting the width.
-    """
-    need = out_width * max_scale
-    return max(r for r in REDUCE_FLAGS if r == 1 or in_width / r >= need)
-
-
-def _padded(arr: Optional[np.ndarray], shape: tuple[int, ...], dtype, fill=0) -> np.ndarray:
-    out = np.full(shape, fill, dtype)
-    if arr is not None:
-        n = min(len(arr), shape[0])
-        out[:n] = arr[:n]
-    return out
-
-
-def prepare_sample(sample: ShardSample, image_size: tuple[int, int], rng: Optional[np.random.Generator],
-                   aug_scale: tuple[float, float] = (1.0, 1.0), aug_flip: float = 0.0,
-                   sequential: bool = True, grid: GridSpec = DEFAULT_GRID) -> TrainSample:
-    """Decode, augment and convert one shard sample.
-
-    Args:
-        sample: from :func:`shards.reader.decode_sample` (JPEGs not decoded yet).
-        image_size: ``(H, W)`` model input.
-        rng: augmentation generator; None applies the deterministic evaluation transform.
-        aug_scale, aug_flip: see :func:`model.augment.sample_image_aug`.
-        sequential: keep the sample's ``is_first`` (scene order); False sets it (no temporal context).
-        grid: label grid, for the shapes of absent label groups.
-    Returns:
-        The sample with every Batch field filled (absent label groups get neutral values and their
-        supervision flags are False).
-    """
-    out_h, out_w = image_size
-    calib = sample.calib
-    present = [i for i in range(len(CAMERA_CHANNELS)) if calib.camera_present[i]]
-    if not present:
-        raise DataError("sample has no camera image", sample.meta.url or None, sample.meta.token, kind="missing_image")
-    orig = (int(calib.image_size[present[0], 0]), int(calib.image_size[present[0], 1]))
-    reduce = choose_reduce(orig[0], out_w, aug_scale[1] if rng is not None else 1.0)
-    decoded = decode_images(sample, reduce)
-    dec_h, dec_w = decoded.images.shape[1:3]
-    # Original pixels -> decoded pixels, in the pixel-centre convention of model.augment.
-    to_decoded = resize_affine(dec_w / orig[0], dec_h / orig[1])
-    c = len(CAMERA_CHANNELS)
-    images = np.zeros((c, 3, out_h, out_w), np.float32)
-    intrinsics = np.zeros((c, 3, 3), np.float64)
-    img_from_ego = np.zeros((c, 4, 4), np.float64)
-    for i in present:
-        aug: ImageAug = (sample_image_aug(rng, (dec_w, dec_h), (out_w, out_h), aug_scale, aug_flip)
-                         if rng is not None else centre_image_aug((dec_w, dec_h), (out_w, out_h)))
-        pixels = apply_image_aug(decoded.images[i], aug)
-        images[i] = ((pixels.astype(np.float32) - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1)
-        intrinsics[i] = aug.affine((dec_w, dec_h)) @ to_decoded @ calib.intrinsics[i]
-        img_from_ego[i] = projection_from(intrinsics[i], calib.ego_from_cam[i])
-
-    shape = grid.shape
-    occ = sample.occupancy
-    fut = sample.future
-    ego = sample.ego
-    ag = sample.agents
-    mp = sample.map
-    if ag is not None:
-        labels = ag.det_label.astype(np.int64)
-        boxes = ag.boxes.astype(np.float32)
-        velocity = np.nan_to_num(ag.velocity.astype(np.float32))  # unknown velocity -> 0 (no mask in the batch)
-        future = ag.future.astype(np.float32)
-        future_mask = ag.future_valid.astype(bool)
-    else:
-        labels = np.zeros(0, np.int64)
-        boxes, velocity = np.zeros((0, 7), np.float32), np.zeros((0, 2), np.float32)
-        future, future_mask = np.zeros((0, 6, 2), np.float32), np.zeros((0, 6), bool)
-    if future.shape[1] != 6:
-        future = _padded(future.transpose(1, 0, 2), (6, len(labels), 2), np.float32).transpose(1, 0, 2)
-        future_mask = _padded(future_mask.T, (6, len(labels)), bool).T
-    fut_valid = _padded(fut.future_valid.astype(bool) if fut is not None else None, (NUM_FUTURE,), bool)
-    eye = np.eye(4, dtype=np.float32)
-    fut_pose = np.tile(eye, (NUM_FUTURE, 1, 1))
-    fut_sem = np.zeros((NUM_FUTURE, *shape), np.int64)
-    if fut is not None:
-        n = min(len(fut.future_valid), NUM_FUTURE)
-        fut_pose[:n] = fut.future_ego_from_ego[:n]
-        fut_sem[:n] = fut.future_semantics[:n]
-    return TrainSample(
-        images=images, img_from_ego=img_from_ego.astype(np.float32), intrinsics=intrinsics.astype(np.float32),
-        ego_from_cam=calib.ego_from_cam.astype(np.float32), prev_ego_from_ego=calib.prev_ego_from_ego.astype(np.float32),
-        is_first=bool(sample.meta.is_first) if sequential else True,
-        occ_semantics=(occ.semantics.astype(np.int64) if occ is not None else np.zeros(shape, np.int64)),
-        mask_camera=(occ.mask_camera.astype(bool) if occ is not None and occ.mask_camera is not None
-                     else np.ones(shape, bool)),
-        flow=(occ.flow.astype(np.float32) / _FLOW_DT if occ is not None and occ.flow is not None
-              else np.zeros((*shape, 3), np.float32)),
-        future_semantics=fut_sem, future_valid=fut_valid, future_ego_from_ego=fut_pose,
-        gt_boxes=boxes, gt_velocity=velocity, gt_labels=labels, gt_future=future, gt_future_mask=future_mask,
-        map_polylines=(mp.polylines.astype(np.float32) if mp is not None else np.zeros((0, _MAP_POINTS, 2), np.float32)),
-        map_labels=(mp.labels.astype(np.int64) if mp is not None else np.zeros(0, np.int64)),
-        ego_future=_padded(ego.ego_future if ego is not None else None, (6, 3), np.float32),
-        ego_future_mask=_padded(ego.ego_future_valid.astype(bool) if ego is not None else None, (6,), bool),
-        ego_history=_padded(ego.ego_history if ego is not None else None, (_HISTORY, 3), np.float32),
-        ego_history_mask=_padded(ego.ego_history_valid.astype(bool) if ego is not None else None, (_HISTORY,), bool),
-        command=int(ego.command) if ego is not None else 2,
-        supervision=sample.supervision.as_tuple(), token=sample.meta.token, scene=sample.meta.scene,
-    )
-
-
-def collate(samples: Sequence[TrainSample]) -> Batch:
-    """Stack samples into a :class:`Batch`, padding boxes and map elements (``Nmax``, ``Mmax`` >= 1)."""
-    b = len(samples)
-    nmax = max([1, *(len(s.gt_labels) for s in samples)])
-    mmax = max([1, *(len(s.map_labels) for s in samples)])
-
-    def stack(name: str, dtype) -> torch.Tensor:
-        return torch.from_numpy(np.stack([np.asarray(getattr(s, name)) for s in samples]).astype(dtype, copy=False))
-
-    gt_boxes = np.zeros((b, nmax, 7), np.float32)
-    gt_velocity = np.zeros((b, nmax, 2), np.float32)
-    gt_labels = np.full((b, nmax), -1, np.int64)
-    gt_future = np.zeros((b, nmax, 6, 2), np.float32)
-    gt_future_mask = np.zeros((b, nmax, 6), bool)
-    map_polylines = np.zeros((b, mmax, _MAP_POINTS, 2), np.float32)
-    map_labels = np.full((b, mmax), -1, np.int64)
-    for i, s in enumerate(samples):
-        n, m = len(s.gt_labels), len(s.map_labels)
-        gt_boxes[i, :n], gt_velocity[i, :n], gt_labels[i, :n] = s.gt_boxes, s.gt_velocity, s.gt_labels
-        gt_future[i, :n], gt_future_mask[i, :n] = s.gt_future, s.gt_future_mask
-        map_polylines[i, :m], map_labels[i, :m] = s.map_polylines, s.map_labels
-    flags = np.array([s.supervision for s in samples], bool).reshape(b, len(SUPERVISION_FLAGS))
-    return Batch(
-        images=stack("images", np.float32), img_from_ego=stack("img_from_ego", np.float32),
-        intrinsics=stack("intrinsics", np.float32), ego_from_cam=stack("ego_from_cam", np.float32),
-        prev_ego_from_ego=stack("prev_ego_from_ego", np.float32),
-        is_first=torch.tensor([s.is_first for s in samples], dtype=torch.bool),
-        occ_semantics=stack("occ_semantics", np.int64), mask_camera=stack("mask_camera", bool),
-        flow=stack("flow", np.float32), future_semantics=stack("future_semantics", np.int64),
-        future_valid=stack("future_valid", bool), future_ego_from_ego=stack("future_ego_from_ego", np.float32),
-        gt_boxes=torch.from_numpy(gt_boxes), gt_velocity=torch.from_numpy(gt_velocity),
-        gt_labels=torch.from_numpy(gt_labels), gt_box_mask=torch.from_numpy(gt_labels >= 0),
-        gt_future=torch.from_numpy(gt_future), gt_future_mask=torch.from_numpy(gt_future_mask),
-        map_polylines=torch.from_numpy(map_polylines), map_labels=torch.from_numpy(map_labels),
-        map_mask=torch.from_numpy(map_labels >= 0),
-        ego_future=stack("ego_future", np.float32), ego_future_mask=stack("ego_future_mask", bool),
-        ego_history=stack("ego_history", np.float32), ego_history_mask=stack("ego_history_mask", bool),
-        command=torch.tensor([s.command for s in samples], dtype=torch.int64),
-        supervision=Supervision(**{n: torch.from_numpy(flags[:, i].copy()) for i, n in enumerate(SUPERVISION_FLAGS)}),
-        tokens=[s.token for s in samples], scenes=[s.scene for s in samples],
-    )
-
-
 def slot_shards(urls: Sequence[str], rank: int, world_size: int, worker: int, num_workers: int) -> list[str]:
     """This (rank, worker)'s shards: webdataset's ``split_by_node`` then ``split_by_worker``.
 
@@ -461,7 +256,7 @@ class ShardStream(IterableDataset):
         return self._random(worker, workers)
 
     # ------------------------------------------------------------------------------ random mode
-    def _random(self, loader_worker: int, workers: int) -> Iterator[Batch]:
+    def _random(self, loader_worker: int, workers: int) -> Iterator[PackedBatch]:
         cfg = self.cfg
         # The DataLoader takes batch j from its worker j % workers, starting at worker 0. A replayed
         # stream starts at global batch skip_batches, so worker w plays the part ("logical worker")
@@ -474,27 +269,28 @@ class ShardStream(IterableDataset):
             while True:
                 yield {"url": shard_rng.choice(mine)}
 
-        raw: Iterator[dict] = _tar_samples(resampled())
+        stream: Iterator[dict] = _tar_samples(resampled())
         if cfg.shuffle_buffer > 0:
             import webdataset as wds
 
-            raw = wds.shuffle(cfg.shuffle_buffer, initial=cfg.shuffle_buffer,
-                              rng=random.Random(_seed(cfg, worker, 2)))(raw)
+            stream = wds.shuffle(cfg.shuffle_buffer, initial=cfg.shuffle_buffer,
+                              rng=random.Random(_seed(cfg, worker, 2)))(stream)
         # Batches this logical worker produced before the replay point.
         done = max(cfg.skip_batches - worker + workers - 1, 0) // workers
         skip = done * cfg.batch_size
-        pending: list[TrainSample] = []
-        for index, sample in enumerate(raw):
+        pending: list = []
+        rngs: list[np.random.Generator] = []
+        for index, raw in enumerate(stream):
             if index < skip:
                 continue
-            rng = np.random.default_rng(_seed(cfg, worker, 3, index))
-            pending.append(self._prepare(sample, rng, sequential=False))
+            pending.append(decode_sample(raw, cfg.grid, cfg.check_crc))
+            rngs.append(np.random.default_rng(_seed(cfg, worker, 3, index)))
             if len(pending) == cfg.batch_size:
-                yield collate(pending)
-                pending = []
+                yield self._pack(pending, rngs, sequential=False)
+                pending, rngs = [], []
 
     # -------------------------------------------------------------------------- sequential mode
-    def _sequential(self, worker: int, workers: int) -> Iterator[TrainSample]:
+    def _sequential(self, worker: int, workers: int) -> Iterator[PackedBatch]:
         cfg = self.cfg
         slots = [b for b in range(cfg.batch_size) if b % workers == worker]
         streams = [self._scene_stream(b) for b in slots]
@@ -502,7 +298,7 @@ class ShardStream(IterableDataset):
             for stream in streams:
                 yield next(stream)
 
-    def _scene_stream(self, slot: int) -> Iterator[TrainSample]:
+    def _scene_stream(self, slot: int) -> Iterator[PackedBatch]:
         cfg = self.cfg
         # Batch slots split this rank's shards as workers do in random mode.
         mine = slot_shards(cfg.urls, cfg.rank, cfg.world_size, slot, cfg.batch_size)
@@ -513,34 +309,53 @@ class ShardStream(IterableDataset):
             for raw in _tar_samples(iter([{"url": u} for u in order])):
                 if index >= cfg.skip_batches:
                     rng = np.random.default_rng(_seed(cfg, slot, 5, index))
-                    yield self._prepare(raw, rng, sequential=True)
+                    yield self._pack([decode_sample(raw, cfg.grid, cfg.check_crc)], [rng], sequential=True)
                 index += 1
 
-    def _prepare(self, raw: dict, rng: np.random.Generator, sequential: bool) -> TrainSample:
+    def _pack(self, samples: list, rngs: list, sequential: bool) -> PackedBatch:
         cfg = self.cfg
-        sample = decode_sample(raw, cfg.grid, cfg.check_crc)
-        return prepare_sample(sample, cfg.image_size, rng if cfg.augment else None, cfg.aug_scale, cfg.aug_flip,
-                              sequential=sequential, grid=cfg.grid)
+        return pack_samples(samples, cfg.image_size, rngs if cfg.augment else None, cfg.aug_scale, cfg.aug_flip,
+                            sequential=sequential, grid=cfg.grid)
 
 
-def build_loader(cfg: StreamConfig) -> Iterator[Batch]:
-    """An endless iterator of Batches for this rank (pinned when ``cfg.pin_memory``).
+def _keep_freed_memory(_worker: int = 0) -> None:
+    """Ask glibc to keep freed large blocks for reuse instead of unmapping them.
 
-    Move each batch with ``batch.to(device, non_blocking=True)``.
+    Every sample allocates tens of MB (decoded JPEGs, label arrays); by default each large block is
+    a fresh ``mmap`` whose pages fault in again on first touch, which costs about as much as the
+    copy itself. Raising the mmap and trim thresholds turns that into plain reuse. A no-op where
+    the C library has no ``mallopt``.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 1 << 31)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+def build_loader(cfg: StreamConfig) -> Iterator[PackedBatch]:
+    """An endless iterator of this rank's batches, packed (see :mod:`model.packed`) and pinned when asked.
+
+    Use each as ``batch = packed.to(device, non_blocking=True)``, which gives the model's
+    :class:`~model.batch.Batch`.
     """
     workers = cfg.effective_workers
     sequential = cfg.scene_sequential
     loader = DataLoader(ShardStream(cfg), batch_size=None, num_workers=workers,
                         pin_memory=cfg.pin_memory and not sequential,
                         prefetch_factor=(2 * cfg.batch_size if sequential else 2) if workers > 0 else None,
-                        persistent_workers=False)
+                        persistent_workers=False, worker_init_fn=_keep_freed_memory if workers > 0 else None)
     if not sequential:
         yield from loader
         return
-    pending: list[TrainSample] = []
-    for sample in loader:
-        pending.append(sample)
+    pending: list[PackedBatch] = []
+    for part in loader:
+        pending.append(part)
         if len(pending) == cfg.batch_size:
-            batch = collate(pending)
+            batch = concat_packed(pending)
             yield batch.pin_memory() if cfg.pin_memory else batch
             pending = []

@@ -101,3 +101,24 @@ def test_sampled_augmentations_stay_in_range_and_are_reproducible():
     assert 60 < flips < 140
     centre = centre_image_aug((1600, 900), (1600, 896))
     assert centre == ImageAug((1600, 900), (0, 4), (1600, 896), False)
+
+
+def test_the_device_warp_matches_opencv_and_keeps_the_corners():
+    import torch
+
+    from model.augment import warp_images
+
+    k, ego_from_cam, corners, uv = _corner_pixels()
+    img = _draw(uv)
+    img[..., 1] = np.arange(W, dtype=np.uint8)[None, :] // 2  # a gradient, so interpolation is compared too
+    for aug in (ImageAug((416, 234), (100, 74), (256, 160), True), ImageAug((280, 158), (-10, -5), (256, 160), False)):
+        a = aug.affine((W, H))
+        ref = apply_image_aug(img, aug).astype(np.float32)
+        src = torch.from_numpy(img).permute(2, 0, 1)[None].float()
+        out = warp_images(src, torch.from_numpy(a)[None].float(), (160, 256))[0].permute(1, 2, 0).numpy()
+        # OpenCV interpolates in 1/32-pixel fixed point: a few levels apart at sharp edges, equal elsewhere.
+        assert np.abs(out - ref).mean() < 0.5 and np.abs(out - ref).max() <= 255 / 32 + 1
+        new_uv = _project(projection_from(a @ k, ego_from_cam), corners)
+        for u, v in new_uv:
+            if 2 <= u < 254 and 2 <= v < 158:  # channel 1 holds the gradient; the dots are in 0 and 2
+                assert out[int(round(v)), int(round(u)), [0, 2]].min() > 100

@@ -13,7 +13,8 @@ import train_data
 
 from datatools.errors import DataError
 from datatools.supervision import SUPERVISION_FLAGS
-from model.loader import StreamConfig, build_loader, choose_reduce, resolve_data_source, slot_shards
+from model.loader import StreamConfig, build_loader, resolve_data_source, slot_shards
+from model.packed import choose_reduce
 from shards.reader import open_shards
 
 
@@ -41,7 +42,7 @@ def _manifest_flags(shard_dir: Path) -> dict[str, dict[str, bool]]:
 
 def test_batches_follow_the_contract_and_carry_each_samples_flags(shard_dir):
     flags = _manifest_flags(shard_dir)
-    batches = _take(_cfg(shard_dir), 3)
+    batches = [p.to("cpu") for p in _take(_cfg(shard_dir), 3)]
     for b in batches:
         b.validate()
         assert b.images.shape[-2:] == (64, 112) and b.occ_semantics.shape[1:] == train_data.GRID.shape

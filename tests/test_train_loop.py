@@ -56,7 +56,7 @@ def _fixed_batch(shard_dir: Path, cfg) -> object:
     stream = StreamConfig(urls=tuple(train_data.shard_paths(shard_dir)), batch_size=4, num_workers=0,
                           image_size=tuple(cfg.model.image_size), grid=train_data.GRID, shuffle_buffer=0,
                           augment=False)
-    return next(build_loader(stream))
+    return next(build_loader(stream)).to("cpu")
 
 
 @pytest.mark.slow
