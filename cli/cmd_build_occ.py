@@ -44,6 +44,8 @@ def build_occ(
                                                           "(default 1.0); farther voxels are ignore (0)."),
     keyframe_limit: Optional[int] = typer.Option(None, "--keyframe-limit", help="Only the first N keyframes of "
                                                  "each scene (quick looks)."),
+    extras: bool = typer.Option(True, "--extras/--no-extras", help="Also build the label groups beside occupancy "
+                                "(visibility masks, flow, future, trajectories, agents, map)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over keyframes."),
 ) -> None:
     """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
@@ -80,7 +82,7 @@ def build_occ(
     try:
         summary = run(config, dataroot, version, out, split=split, scenes=_scene_list(scenes), workers=workers,
                       executor=executor, ray_address=ray_address, strict=strict, exports=exports,
-                      keyframe_limit=keyframe_limit, progress=progress)
+                      keyframe_limit=keyframe_limit, extras=extras, progress=progress)
     except (DataError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None

@@ -140,7 +140,8 @@ def _clean_root(out: Path) -> None:
 def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path | str, *,
               split: Optional[str] = None, scenes: Optional[list[str]] = None, workers: Optional[int] = None,
               executor: str = "process", ray_address: Optional[str] = None, strict: bool = False,
-              exports: tuple = (), keyframe_limit: Optional[int] = None, progress: bool = True) -> BuildSummary:
+              exports: tuple = (), keyframe_limit: Optional[int] = None, extras: bool = True,
+              progress: bool = True) -> BuildSummary:
     """Build semantic occupancy labels for a dataset into a label store.
 
     Args:
@@ -155,6 +156,8 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
         strict: any problem makes :attr:`BuildSummary.ok` False (the CLI exits non-zero).
         exports: extra formats, e.g. ``("surroundocc",)``.
         keyframe_limit: only the first N keyframes of each scene (quick looks, benchmarks).
+        extras: also build the label groups beside occupancy (masks, flow, future, trajectories,
+            agents, map; :mod:`labels.extras`).
         progress: show a progress bar over keyframes.
     Returns:
         The :class:`BuildSummary`; ``out/manifest.json`` is written.
@@ -180,7 +183,7 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
     records = _select(src, split, scenes)
     out.mkdir(parents=True, exist_ok=True)
     _clean_root(out)
-    key = build_key(config, exports, keyframe_limit)
+    key = build_key(config, exports, keyframe_limit, extras)
 
     results: dict[str, SceneResult] = {}
     tasks: list[SceneTask] = []
@@ -189,7 +192,8 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
         if done is not None:
             results[rec.name] = done
         else:
-            tasks.append(SceneTask(str(src.dataroot), version, rec.name, str(out), config, exports, keyframe_limit))
+            tasks.append(SceneTask(str(src.dataroot), version, rec.name, str(out), config, exports, keyframe_limit,
+                                   extras))
     n_kf = {rec.name: min(len(rec), keyframe_limit or len(rec)) for rec in records}
     bar = tqdm(total=sum(n_kf[t.scene] for t in tasks), unit="keyframe", desc="build-occ",
                disable=not progress or not tasks, dynamic_ncols=True)
@@ -217,6 +221,7 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
 
     ordered = [results[rec.name] for rec in records if rec.name in results]
     manifest = manifest_dict(config, ordered, version=version, split=split, scenes_requested=scenes,
-                             exports=exports, keyframe_limit=keyframe_limit, build_key=key, code=code_version())
+                             exports=exports, keyframe_limit=keyframe_limit, build_key=key, code=code_version(),
+                             extras=extras)
     path = write_manifest(out, manifest)
     return BuildSummary(out, path, tuple(ordered), time.perf_counter() - t_start, workers, executor, strict)

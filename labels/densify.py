@@ -36,12 +36,11 @@ def _o3d():
 def _native_stderr_silenced():
     """PoissonRecon prints warnings (``getValue assumes leaf node``) straight to file descriptor 2,
     past open3d's verbosity setting; silence that descriptor for the call."""
+    fd = 2  # the C library's stderr, whatever Python's sys.stderr has been replaced with
     try:
-        fd = sys.stderr.fileno()
+        sys.stderr.flush()
     except (AttributeError, OSError, ValueError):
-        yield
-        return
-    sys.stderr.flush()
+        pass
     saved = os.dup(fd)
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:

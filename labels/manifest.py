@@ -4,7 +4,8 @@ Layout of ``manifest.json`` (stable JSON, sorted keys):
 
 - ``format`` / ``format_version``: ``gaussianad-labels`` / 1;
 - ``code_version``: ``{"package": <gaussianad version>, "git": <git describe or null>}``;
-- ``config``: :meth:`OccConfig.to_dict`; ``grid``: :meth:`GridSpec.to_dict`; ``build_key``;
+- ``config``: :meth:`OccConfig.to_dict`; ``extras_config``: the extra label groups' parameters
+  (null when they were not built); ``grid``: :meth:`GridSpec.to_dict`; ``build_key``;
 - ``dataset``: ``{"version", "split", "scenes_requested"}``; ``exports``; ``keyframe_limit``;
 - ``supervision_flags``: the flag names in order;
 - ``scenes``: per scene in dataset order: name, token, status, number of keyframes, ``timing``
@@ -14,7 +15,8 @@ Layout of ``manifest.json`` (stable JSON, sorted keys):
   ``occupied_voxels``, ``exports`` and the ``problems`` that name it;
 - ``summary``: counts.
 
-Only ``timing`` and ``peak_rss_mib`` differ between two runs over the same input.
+Only ``timing`` and ``peak_rss_mib`` differ between two runs over the same input (a scene finished
+by an earlier run keeps that run's values and reads ``done``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Optional
 from datatools.supervision import SUPERVISION_FLAGS
 from labels.atomic_io import write_json_atomic
 from labels.config import OccConfig
+from labels.extras import extras_config
 from labels.scene_task import SCENE_RECORD, SceneResult
 
 __all__ = ["MANIFEST_NAME", "FORMAT", "FORMAT_VERSION", "code_version", "manifest_dict", "write_manifest",
@@ -67,11 +70,12 @@ def read_scene_record(out: Path | str, scene: str) -> Optional[SceneResult]:
 
 def manifest_dict(config: OccConfig, results: list[SceneResult], *, version: str, split: Optional[str],
                   scenes_requested: Optional[list[str]], exports: tuple, keyframe_limit: Optional[int],
-                  build_key: str, code: dict) -> dict:
+                  build_key: str, code: dict, extras: bool = True) -> dict:
     """The manifest as a JSON-ready dict (see the module docstring)."""
     scenes, samples = [], []
     for r in results:
-        scenes.append({"name": r.scene, "token": r.token, "status": r.status, "num_keyframes": r.num_keyframes,
+        status = "done" if r.status == "reused" else r.status  # a finished scene reads the same, whichever run
+        scenes.append({"name": r.scene, "token": r.token, "status": status, "num_keyframes": r.num_keyframes,
                        "num_scans": r.num_scans, "num_scans_total": r.num_scans_total, "timing": r.timing.to_dict(),
                        "peak_rss_mib": round(r.peak_rss_mib, 1), "problems": [p.to_dict() for p in r.problems]})
         for s in r.samples:
@@ -88,7 +92,9 @@ def manifest_dict(config: OccConfig, results: list[SceneResult], *, version: str
         "problems": len(problems),
         "flag_counts": {f: sum(bool(s["flags"][f]) for s in samples) for f in SUPERVISION_FLAGS},
     }
+    extras_cfg = extras_config(config).to_dict() if extras else None
     return {"format": FORMAT, "format_version": FORMAT_VERSION, "code_version": code, "config": config.to_dict(),
+            "extras_config": extras_cfg,
             "grid": config.grid.to_dict(), "build_key": build_key,
             "dataset": {"version": version, "split": split, "scenes_requested": scenes_requested},
             "exports": sorted(exports), "keyframe_limit": keyframe_limit,

@@ -17,6 +17,8 @@ Degradation rules (what happens to a sample; the problem is always named):
 
 from __future__ import annotations
 
+import hashlib
+import json
 import resource
 import time
 import traceback
@@ -34,7 +36,14 @@ from labels.aggregate import aggregate_scene
 from labels.atomic_io import remove_stale_temporaries, write_json_atomic, write_npy_atomic, write_npz_atomic
 from labels.config import OccConfig
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
-from labels.extras import EXTRA_FILES, OCCUPANCY_FLAGS, SceneExtras, extras_config
+from labels.extras import (
+    EXTRA_FILES,
+    EXTRA_FLAGS,
+    OCCUPANCY_FLAGS,
+    KeyframeExtras,
+    SceneExtras,
+    extras_config,
+)
 from labels.occupancy import label_keyframe
 from labels.problems import Problem
 from labels.semantics import static_labels
@@ -74,6 +83,8 @@ class SceneTask:
         config: the occupancy configuration.
         exports: extra formats to write (subset of :data:`EXPORTS`).
         keyframe_limit: build only the first N keyframes (aggregation still reads every scan).
+        extras: also build the extra label groups (:mod:`labels.extras`); off, only ``semantics``
+            is written and their flags are False with a reason.
     """
 
     dataroot: str
@@ -83,11 +94,19 @@ class SceneTask:
     config: OccConfig
     exports: tuple = ()
     keyframe_limit: Optional[int] = None
+    extras: bool = True
 
 
-def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int]) -> str:
-    """What a finished scene must match to be reused: the config fingerprint, exports and limit."""
-    return f"{config.fingerprint()}|{','.join(sorted(exports))}|{keyframe_limit if keyframe_limit else 'all'}"
+def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int], extras: bool = True) -> str:
+    """What a finished scene must match to be reused: the occupancy configuration's fingerprint, the
+    extra groups' configuration (or their absence), the exports and the keyframe limit."""
+    if extras:
+        blob = json.dumps(extras_config(config).to_dict(), sort_keys=True, separators=(",", ":"))
+        groups = hashlib.sha256(blob.encode()).hexdigest()[:16]
+    else:
+        groups = "no-extras"
+    limit = keyframe_limit if keyframe_limit else "all"
+    return f"{config.fingerprint()}|{groups}|{','.join(sorted(exports))}|{limit}"
 
 
 @dataclass(frozen=True)
@@ -238,7 +257,7 @@ def run_scene_task(task: SceneTask, on_keyframe: Optional[Callable[[], None]] = 
         The :class:`SceneResult`; never raises for bad input or internal errors of this scene.
     """
     t_start = time.perf_counter()
-    key = build_key(task.config, task.exports, task.keyframe_limit)
+    key = build_key(task.config, task.exports, task.keyframe_limit, task.extras)
     scene_dir = Path(task.out) / task.scene
     remove_stale_temporaries(scene_dir)
     try:
@@ -257,7 +276,7 @@ def failed_result(task: SceneTask, problem: Problem, seconds: float = 0.0) -> Sc
     """The result of a scene that could not be built (nothing recorded: a re-run retries it)."""
     return SceneResult(task.scene, "", "failed", (), (problem,), SceneTiming(total=seconds),
                        peak_rss_mib=_peak_rss_mib(), build_key=build_key(task.config, task.exports,
-                                                                         task.keyframe_limit))
+                                                                         task.keyframe_limit, task.extras))
 
 
 def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
@@ -306,12 +325,13 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
     grids = {kf.token: semantics for kf, semantics, _ in built}
     scene_kfs = [kb.keyframe for kb in agg.keyframes]
     scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
-                               extras_config(config))
-    problems.extend(scene_extras.problems)
+                               extras_config(config)) if task.extras else None
+    if scene_extras is not None:
+        problems.extend(scene_extras.problems)
     t_extras += time.perf_counter() - t2
     for kf, semantics, exported in built:
         t2 = time.perf_counter()
-        extras = scene_extras.keyframe(kf.index)
+        extras = scene_extras.keyframe(kf.index) if scene_extras is not None else _extras_not_built()
         problems.extend(extras.problems)
         t3 = time.perf_counter()
         t_extras += t3 - t2
@@ -345,3 +365,8 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
                          agg.num_scans, agg.num_scans_total, _peak_rss_mib(), key)
     write_json_atomic(scene_dir / SCENE_RECORD, result.to_dict())
     return result
+
+
+def _extras_not_built() -> KeyframeExtras:
+    return KeyframeExtras(flags={f: False for f in EXTRA_FLAGS},
+                          reasons={f: "not built: build-occ ran without the extra label groups" for f in EXTRA_FLAGS})
