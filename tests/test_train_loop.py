@@ -146,3 +146,19 @@ def test_backbone_learns_ten_times_slower_and_weight_decay_is_set():
     assert all(g["weight_decay"] == 0.01 for g in opt.param_groups)
     n_backbone = sum(p.numel() for p in model.backbone.parameters() if p.requires_grad)
     assert sum(p.numel() for p in groups["backbone"]["params"]) == n_backbone
+
+
+@pytest.mark.slow
+def test_accumulation_and_scene_sequential_temporal_state(shard_dir, tmp_path):
+    run = _run(shard_dir, tmp_path / "acc", steps=2, accumulate=2, checkpoint_every=2)
+    summary = train(run)
+    ck = load_checkpoint(summary.checkpoint)
+    assert ck.micro_batches == 4 and ck.temporal == []  # random mode keeps no temporal state
+    records = _records(run.out)
+    # Two micro-batches of two samples per step: up to four samples per term.
+    assert max(r["samples/detection_cls"] for r in records) <= 4
+    assert sum(r["samples/detection_cls"] + r["samples/occupancy"] for r in records) > 4
+    seq = _run(shard_dir, tmp_path / "seq", steps=2, scene_sequential=True, checkpoint_every=2, num_workers=2)
+    ck = load_checkpoint(train(seq).checkpoint)
+    assert len(ck.temporal) == 1  # tiny keeps one frame of history
+    assert ck.temporal[0]["means"].shape[0] == seq.train.batch_size
