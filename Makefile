@@ -28,8 +28,28 @@ $(STAMP): pyproject.toml
 	$(PY) -c "import open3d, spconv.pytorch, nuscenes, webdataset, torch; print('environment ready: torch', torch.__version__)"
 	touch $(STAMP)
 
+# The main job end to end on the embedded synthetic world; every step is a user-facing command.
+DEMO_STEPS ?= 60
+DATA := $(VENV)/bin/gaussianad-data
 demo: $(STAMP)
-	$(PY) -m cli.demo --out $(DEMO_DIR)
+	rm -rf $(DEMO_DIR)
+	@echo "== 1/7 synthetic nuScenes-format world"
+	$(DATA) synth --out $(DEMO_DIR)/dataroot --scenes 3 --samples 8
+	@echo "== 2/7 occupancy and the other labels, scored against the analytic truth"
+	$(DATA) build-occ --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --out $(DEMO_DIR)/labels
+	$(DATA) score --labels $(DEMO_DIR)/labels --truth $(DEMO_DIR)/dataroot/truth
+	@echo "== 3/7 webdataset shards, verified"
+	$(DATA) shard --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --labels $(DEMO_DIR)/labels --out $(DEMO_DIR)/shards --split train --quiet
+	$(DATA) shard --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --labels $(DEMO_DIR)/labels --out $(DEMO_DIR)/shards --split val --quiet
+	$(DATA) verify $(DEMO_DIR)/shards
+	$(DATA) inspect $(DEMO_DIR)/shards
+	@echo "== 4/7 train the tiny GaussianAD model ($(DEMO_STEPS) steps)"
+	$(VENV)/bin/gaussianad-train --manifest $(DEMO_DIR)/shards --split train --config tiny --steps $(DEMO_STEPS) --out $(DEMO_DIR)/run
+	@echo "== 5/7 evaluate on the val split"
+	$(VENV)/bin/gaussianad-eval --checkpoint $(DEMO_DIR)/run/checkpoints/last.pt --manifest $(DEMO_DIR)/shards --split val --dataroot $(DEMO_DIR)/dataroot --out $(DEMO_DIR)/metrics.json --render 2
+	@echo "== 6/7 pictures of one labelled sample"
+	$(DATA) show --shards $(DEMO_DIR)/shards --index 3 --out $(DEMO_DIR)/pictures
+	@echo "== 7/7 done: pictures are in $(DEMO_DIR)/pictures and $(DEMO_DIR)/eval_pictures"
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -13,7 +13,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 def _register() -> None:
-    from cli import cmd_build_occ, cmd_inspect, cmd_shard, cmd_show, cmd_synth, cmd_verify
+    from cli import cmd_build_occ, cmd_inspect, cmd_score, cmd_shard, cmd_show, cmd_synth, cmd_verify
 
     app.command("synth")(cmd_synth.synth)
     app.command("show")(cmd_show.show)
@@ -21,6 +21,7 @@ def _register() -> None:
     app.command("verify")(cmd_verify.verify)
     app.command("inspect")(cmd_inspect.inspect)
     app.command("build-occ")(cmd_build_occ.build_occ)
+    app.command("score")(cmd_score.score)
 
 
 _register()

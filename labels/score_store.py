@@ -1,0 +1,71 @@
+"""Score a whole label store against a truth folder laid out like it (the synthetic world's truth)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from datatools.errors import DataError
+from labels.quality import QualityCounts, QualityScore, count_labels
+
+__all__ = ["StoreScore", "score_store"]
+
+
+@dataclass(frozen=True)
+class StoreScore:
+    """Scores summed over every keyframe that has both labels and truth.
+
+    Attributes:
+        score: precision / recall / IoU / mIoU / per-class IoU over all scored keyframes.
+        samples: keyframes scored.
+        missing_truth: sample tokens with labels but no truth file (not scored).
+    """
+
+    score: QualityScore
+    samples: int
+    missing_truth: tuple
+
+    def table(self) -> str:
+        s = self.score
+        lines = [f"label quality over {self.samples} keyframes (labels vs analytic truth):",
+                 f"  precision {s.precision:.3f}  recall {s.recall:.3f}  IoU {s.iou:.3f}  mIoU {s.miou:.3f}"]
+        present = [(k, v) for k, v in s.per_class_iou.items() if not np.isnan(v)]
+        lines += [f"  {k:<22s} IoU {v:.3f}" for k, v in present]
+        if self.missing_truth:
+            lines.append(f"  {len(self.missing_truth)} labelled keyframes have no truth file (not scored)")
+        return "\n".join(lines)
+
+
+def score_store(labels: Path | str, truth: Path | str, progress: bool = True) -> StoreScore:
+    """Score ``labels/<scene>/<token>/labels.npz`` against ``truth/<scene>/<token>.npz``.
+
+    Both hold ``semantics`` uint8 grids of the same shape in the keyframe's ego frame.
+    Raises:
+        DataError: no labelled keyframe at all, or a truth grid of another shape (names the file).
+    """
+    labels, truth = Path(labels), Path(truth)
+    files = sorted(labels.glob("*/*/labels.npz"))
+    if not files:
+        raise DataError("no labels.npz found in the label store", labels, kind="empty_label_store")
+    total = QualityCounts.zero()
+    missing: list[str] = []
+    scored = 0
+    for path in tqdm(files, desc="score", unit="keyframe", disable=not progress):
+        scene, token = path.parent.parent.name, path.parent.name
+        truth_path = truth / scene / f"{token}.npz"
+        if not truth_path.is_file():
+            missing.append(token)
+            continue
+        with np.load(path, allow_pickle=False) as f:
+            pred = f["semantics"]
+        with np.load(truth_path, allow_pickle=False) as f:
+            true = f["semantics"]
+        if pred.shape != true.shape:
+            raise DataError(f"truth grid {true.shape} differs from the label grid {pred.shape}", truth_path, token,
+                            kind="grid_mismatch")
+        total = total + count_labels(pred, true)
+        scored += 1
+    return StoreScore(total.score(), scored, tuple(missing))
