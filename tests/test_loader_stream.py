@@ -99,7 +99,7 @@ def test_scene_sequential_slots_walk_their_scenes_in_order(shard_dir):
     cfg = _cfg(shard_dir, scene_sequential=True, num_workers=2, shuffle_buffer=0)
     batches = _take(cfg, 6)
     order = {}
-    for sample in open_shards(train_data.shard_dir_urls(shard_dir)):
+    for sample in open_shards(train_data.shard_paths(shard_dir)):
         order[sample.meta.token] = (sample.meta.scene, sample.meta.sample_index)
     for slot in range(cfg.batch_size):
         seq = [order[b.tokens[slot]] for b in batches]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from datatools.boxes import points_in_boxes
-from datatools.geometry import invert_transform, matrix_to_yaw
+from datatools.geometry import matrix_to_yaw
 from datatools.grid import GridSpec
 from datatools.supervision import SUPERVISION_FLAGS
 
@@ -204,16 +204,6 @@ def mixed_flags(index: int) -> tuple[str, ...]:
     return (ALL, OCC_ONLY, BOXES_ONLY, TRAJ_ONLY)[index % 4]
 
 
-def shard_dir_urls(shards: Path) -> list[str]:
-    """Alias of :func:`shard_paths` (reads better where a folder is opened in order)."""
-    return shard_paths(shards)
-
-
 def shard_paths(shards: Path) -> list[str]:
     """The shard files of a folder, in name order."""
     return sorted(str(p) for p in shards.glob("*.tar"))
-
-
-def ego_frame(transform: np.ndarray) -> np.ndarray:
-    """Convenience: a rigid transform's inverse (used by tests comparing poses)."""
-    return invert_transform(transform)
