@@ -26,8 +26,8 @@ from labels.quality import QualityCounts, count_labels
 
 REPO = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-synth"
-QUALITY_FLOOR = {"precision": 0.90, "iou": 0.50, "miou": 0.36}
-"""Measured on this fixture's scene synth-0000 (default mode): precision 0.95, IoU 0.57, mIoU 0.42."""
+QUALITY_FLOOR = {"precision": 0.92, "iou": 0.53, "miou": 0.38}
+"""Measured on this fixture's scene synth-0000 (default mode): precision 0.95, IoU 0.57, mIoU 0.41."""
 FAST_FIELDS = {"static_cell": 1.0, "static_downsample": 0.4, "object_cell": 0.4}
 FAST = OccConfig(**FAST_FIELDS)
 """Coarser meshing for the tests of the machinery (same code paths, a third of the time)."""
