@@ -1,7 +1,7 @@
 """`gaussianad-eval`: evaluate a checkpoint on shards; write a metrics JSON and print a table.
 
     gaussianad-eval --checkpoint RUN/checkpoints/step-00002000.pt --manifest S/manifest.json --split val \\
-        --out RUN/eval.json [--dataroot D]
+        --out RUN/eval.json [--dataroot D] [--render 4]
 """
 
 from __future__ import annotations
@@ -25,6 +25,9 @@ def eval_command(
     version: Optional[str] = typer.Option(None, help="dataroot version (default: the manifest's source version)"),
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
     max_samples: Optional[int] = typer.Option(None, help="evaluate only the first N samples"),
+    render: int = typer.Option(0, min=0, help="prediction-vs-truth pictures of the first N samples"),
+    render_dir: Optional[Path] = typer.Option(None, help="folder for those pictures (default: eval_pictures "
+                                              "beside --out)"),
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
     """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
@@ -40,13 +43,15 @@ def eval_command(
         raise typer.BadParameter("device must be auto, cpu or cuda")
     try:
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
-        report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device, max_samples, progress))
+        pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
+        report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device, max_samples, progress, render,
+                                     pictures if render else None))
     except DataError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     write_report(report, out)
     typer.echo(format_table(report))
-    typer.echo(f"metrics written to {out}")
+    typer.echo(f"metrics written to {out}" + (f"; pictures in {pictures}" if render else ""))
 
 
 def main() -> None:

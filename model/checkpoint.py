@@ -39,7 +39,8 @@ import torch
 from datatools.errors import DataError
 
 __all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "save_checkpoint", "load_checkpoint", "capture_rng",
-           "restore_rng", "code_version", "step_checkpoint_path", "latest_checkpoint", "prune_checkpoints"]
+           "restore_rng", "code_version", "step_checkpoint_path", "latest_checkpoint", "prune_checkpoints",
+           "link_last", "LAST_NAME"]
 
 CHECKPOINT_FORMAT = 1
 _STEP_NAME = re.compile(r"^step-(\d{8})\.pt$")
@@ -180,6 +181,27 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
 def step_checkpoint_path(folder: Path | str, step: int) -> Path:
     """``<folder>/step-00001234.pt``."""
     return Path(folder) / f"step-{step:08d}.pt"
+
+
+LAST_NAME = "last.pt"
+"""``RUN/checkpoints/last.pt``: always the most recent checkpoint (a hard link, or a copy where links fail)."""
+
+
+def link_last(path: Path | str) -> Path:
+    """Point ``<folder>/last.pt`` at ``path`` atomically; returns the ``last.pt`` path."""
+    import shutil
+
+    path = Path(path)
+    last = path.parent / LAST_NAME
+    tmp = path.parent / f".{LAST_NAME}.tmp-{os.getpid()}"
+    if tmp.exists():
+        tmp.unlink()
+    try:
+        os.link(path, tmp)
+    except OSError:
+        shutil.copyfile(path, tmp)
+    os.replace(tmp, last)
+    return last
 
 
 def latest_checkpoint(folder: Path | str) -> Optional[Path]:

@@ -67,6 +67,8 @@ class EvalConfig:
         device: ``auto``, ``cpu`` or ``cuda``.
         max_samples: stop after this many samples (None: all).
         progress: show a progress bar.
+        render: prediction-versus-truth pictures of the first ``render`` samples (0: none).
+        render_dir: where those PNGs go (required when ``render`` > 0).
     """
 
     checkpoint: Path
@@ -76,6 +78,8 @@ class EvalConfig:
     device: str = "auto"
     max_samples: Optional[int] = None
     progress: bool = True
+    render: int = 0
+    render_dir: Optional[Path] = None
 
 
 @dataclass(frozen=True)
@@ -225,6 +229,8 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
                 det_gt[token] = DetectionPrediction(ag.boxes, np.nan_to_num(ag.velocity), ag.det_label,
                                                     np.ones(len(ag.det_label)))
                 det_pts[token] = ag.num_lidar_pts
+            if n <= cfg.render:
+                _render(cfg, sample, packed, out, label_grid, n)
             if sup.map and sample.map is not None:
                 counts["map"] += 1
                 m = out.map_elements
@@ -248,6 +254,44 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
         occupancy_camera=occ_cam.result() if counts["camera_mask"] else None,
         forecasting=forecast.result() if counts["future_occupancy"] else None,
         detection=detection, map=map_acc.result() if counts["map"] else None, counts=counts)
+
+
+def _render(cfg: EvalConfig, sample, packed, out, grid, index: int) -> Path:
+    """One prediction-versus-truth picture (``datatools.viz.compare``), captioned with its own metrics."""
+    from datatools.viz.compare import PredictionPair, render_prediction
+    from datatools.viz.image_io import write_png
+    from datatools.viz.sample import boxes_from_array
+    from model.metrics.occupancy import occupancy_metrics
+
+    if cfg.render_dir is None:
+        raise ValueError("EvalConfig.render needs render_dir")
+    sup = sample.supervision
+    occ_pred = upsample_labels(out.occupancy[0].cpu().numpy(), grid.shape).astype(np.uint8)
+    occ_true = packed.occ_semantics[0].numpy() if sup.occupancy else None
+    captions = {}
+    if occ_true is not None:
+        r = occupancy_metrics(occ_pred, occ_true)
+        captions["occupancy"] = f"this sample: mIoU {_f(r.miou, 100.0)} %  IoU {_f(r.iou, 100.0)} %"
+    plan_true = packed.ego_future[0].numpy() if sup.planning else None
+    if plan_true is not None:
+        valid = packed.ego_future_mask[0].numpy()
+        err = np.linalg.norm(out.waypoints[0, :, :2].cpu().numpy() - plan_true[:, :2], axis=1)
+        captions["plan"] = "L2 per waypoint (m): " + " ".join(f"{e:.2f}" if v else "-" for e, v in zip(err, valid))
+    ag = sample.agents if sup.detection else None
+    future_pred = (upsample_labels(out.future_occupancy[0].cpu().numpy(), grid.shape).astype(np.uint8)
+                   if out.future_occupancy is not None and sup.future_occupancy else None)
+    pair = PredictionPair(
+        token=sample.meta.token, grid=grid, occ_pred=occ_pred, occ_true=occ_true,
+        occ_mask=packed.mask_camera[0].numpy() if sup.mask_camera else None,
+        boxes_pred=boxes_from_array(out.boxes.boxes[0].cpu().numpy()) if ag is not None else None,
+        boxes_true=boxes_from_array(ag.boxes) if ag is not None else None,
+        box_scores=out.boxes.scores[0].cpu().numpy() if ag is not None else None,
+        plan_pred=out.waypoints[0].cpu().numpy() if plan_true is not None else None, plan_true=plan_true,
+        plan_valid=packed.ego_future_mask[0].numpy() if plan_true is not None else None,
+        command=int(packed.command[0]) if plan_true is not None else -1,
+        future_pred=future_pred, future_true=packed.future_semantics[0].numpy() if future_pred is not None else None,
+        future_valid=packed.future_valid[0].numpy() if future_pred is not None else None, captions=captions)
+    return write_png(Path(cfg.render_dir) / f"{index:03d}-{sample.meta.token}.png", render_prediction(pair))
 
 
 def write_report(report: EvalReport, path: Path) -> None:

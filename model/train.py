@@ -17,7 +17,7 @@ optimizer, scaler, step, data position, RNG states, temporal state), so a resume
 ``exact`` data replay reproduces the losses of an uninterrupted one.
 
 Outputs in the run folder ``RUN/``: ``metrics.jsonl`` (one JSON object per logged step),
-``checkpoints/step-XXXXXXXX.pt``, ``tensorboard/`` event files, ``config.json`` (the full config),
+``checkpoints/step-XXXXXXXX.pt`` (and ``checkpoints/last.pt``, the latest), ``tensorboard/`` event files, ``config.json`` (the full config),
 ``ranks/rank-<r>.json`` (each rank's final step count and parameter checksum: DDP ranks agree).
 """
 
@@ -44,6 +44,7 @@ from model.checkpoint import (
     Checkpoint,
     capture_rng,
     latest_checkpoint,
+    link_last,
     load_checkpoint,
     prune_checkpoints,
     restore_rng,
@@ -405,6 +406,7 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
                         schedule=dataclasses.asdict(schedule), rng=capture_rng(),
                         counters={"nonfinite_skips": skipped}, config=config_doc,
                         schema_version=run.data.schema_version, temporal=_state_tensors(temporal))
+                    link_last(last_ckpt)
                     prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
                 else:
                     last_ckpt = step_checkpoint_path(ckpt_dir, step)

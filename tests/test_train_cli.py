@@ -44,7 +44,10 @@ def trained(shard_dir, tmp_path_factory) -> Path:
 def test_train_writes_metrics_checkpoints_and_tensorboard(trained):
     records = [json.loads(line) for line in (trained / "metrics.jsonl").read_text().splitlines()]
     assert records and all({"step", "loss"} <= set(r) for r in records) and records[-1]["step"] == 3
-    assert sorted(p.name for p in (trained / "checkpoints").iterdir()) == ["step-00000002.pt", "step-00000003.pt"]
+    assert sorted(p.name for p in (trained / "checkpoints").iterdir()) == ["last.pt", "step-00000002.pt",
+                                                                          "step-00000003.pt"]
+    last = (trained / "checkpoints" / "last.pt").read_bytes()
+    assert last == (trained / "checkpoints" / "step-00000003.pt").read_bytes()
     assert any(p.name.startswith("events.out.tfevents") for p in (trained / "tensorboard").iterdir())
     assert json.loads((trained / "config.json").read_text())["train"]["steps"] == 3
 
@@ -82,7 +85,7 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
             str(shard_dir / "manifest.json"), "--out", str(out), "--no-progress", "--device", "cpu",
             "--max-samples", str(EVAL_SAMPLES)]
     if with_dataroot:
-        args += ["--dataroot", str(shard_dir.parent / "data")]
+        args += ["--dataroot", str(shard_dir.parent / "data"), "--render", "2"]
     res = runner.invoke(eval_app, args)
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
@@ -102,6 +105,8 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
     assert set(doc["map"]["ap"]["divider"]) == {"0.5", "1.0", "1.5"}
     for line in ("L2 (m) prefix_mean", "collision (%) at_time", "occupancy (mask_camera)", "4D forecasting", "mAP"):
         assert line in res.output
+    pictures = sorted((tmp_path / "eval_pictures").glob("*.png")) if with_dataroot else []
+    assert len(pictures) == (2 if with_dataroot else 0)
 
 
 def test_coarse_predictions_are_compared_at_label_resolution():

@@ -46,4 +46,5 @@ def test_two_ranks_take_the_same_steps_never_hang_and_end_identical(shard_dir, t
     # Counts are summed over both ranks (one sample each per step).
     assert all(r["samples/detection_cls"] <= 2 and r["samples/occupancy"] <= 2 for r in records)
     assert any(r["samples/occupancy"] == 1 for r in records)  # ranks with different label groups in one step
-    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-00000005.pt", "step-00000010.pt"]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.pt", "step-00000005.pt",
+                                                                      "step-00000010.pt"]
