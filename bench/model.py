@@ -1,7 +1,9 @@
 """Benchmark one GaussianAD training step (forward, losses, backward) at batch 1: time and peak memory.
 
 Prints one JSON document with, per preset (``tiny``, ``paper``) and device (CPU; CUDA when present):
-forward / loss / backward seconds (best of the timed steps after a warm-up step), peak memory, and,
+forward / loss / backward seconds (best of the timed steps after a warm-up step), the process CPU
+seconds of that step (with one thread a load-independent measure of the work), the machine's load
+average, peak memory, and,
 when a training step does not fit, the error and an inference-only (``no_grad``) measurement.
 
     python bench/model.py [--presets tiny,paper] [--steps 3] [--mem-limit-gb 10] [--threads 0]
@@ -80,6 +82,7 @@ def _child(preset: str, device_name: str, steps: int, mode: str, mem_limit_gb: f
     warmup = 1 if (preset == "tiny" or device.type == "cuda") else 0
     for i in range(warmup + steps):
         sync()
+        c0 = time.process_time()
         t0 = time.perf_counter()
         if mode == "train":
             model.train()
@@ -101,14 +104,16 @@ def _child(preset: str, device_name: str, steps: int, mode: str, mem_limit_gb: f
             sync()
             t1 = t2 = t3 = time.perf_counter()
             del out
+        cpu = time.process_time() - c0
         if i >= warmup:
-            times.append((t1 - t0, t2 - t1, t3 - t2))
-    best = min(times, key=sum)
+            times.append((t1 - t0, t2 - t1, t3 - t2, cpu))
+    best = min(times, key=lambda t: sum(t[:3]))
     res = {"preset": preset, "device": device_name, "mode": mode, "fits": True, "parameters": params,
            "gaussians": cfg.model.num_gaussians, "image_size": list(cfg.model.image_size),
            "grid": list(cfg.model.grid.shape), "timed_steps": len(times),
            "forward_s": round(best[0], 3), "loss_s": round(best[1], 3), "backward_s": round(best[2], 3),
-           "step_s": round(sum(best), 3)}
+           "step_s": round(sum(best[:3]), 3), "step_cpu_s": round(best[3], 3),
+           "load_avg_1min": round(os.getloadavg()[0], 2)}
     if device.type == "cuda":
         res["peak_gpu_mem_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
         res["gpu"] = torch.cuda.get_device_name(device)

@@ -267,13 +267,13 @@ def paper_config() -> GaussianADConfig:
 def tiny_config() -> GaussianADConfig:
     """A CPU-sized model for tests and the demo.
 
-    4,096 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
+    3,072 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
     occupancy on a 1 m grid (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame,
     future-scene loss at the 1 s / 2 s / 3 s steps.
     """
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
     model = ModelConfig(
-        image_size=(96, 160), grid=grid, num_gaussians=4096, embed_dim=64,
+        image_size=(96, 160), grid=grid, num_gaussians=3072, embed_dim=64,
         scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1,
         backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
                                 out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),

@@ -53,9 +53,10 @@ class SparseNeck(nn.Module):
         st = spconv.SparseConvTensor(scatter_mean(x, sites), sites.indices, list(self.spatial_shape), b)
         st = self.pool(self.net(st))
         idx = st.indices.to(torch.int64)
-        stride = 4 * self.voxel_size
-        cx = self.grid.range_min[0] + (idx[:, 1].to(x.dtype) + 0.5) * stride
-        cy = self.grid.range_min[1] + (idx[:, 2].to(x.dtype) + 0.5) * stride
+        # Output j of the two stride-2 convs (kernel 3, padding 1) is centred on input voxel 4j.
+        v = self.voxel_size
+        cx = self.grid.range_min[0] + (4 * idx[:, 1].to(x.dtype) + 0.5) * v
+        cy = self.grid.range_min[1] + (4 * idx[:, 2].to(x.dtype) + 0.5) * v
         cz = torch.full_like(cx, 0.5 * (self.grid.range_min[2] + self.grid.range_max[2]))
         return pad_tokens(st.features, torch.stack([cx, cy, cz], dim=-1), idx[:, 0], b)
 

@@ -14,6 +14,16 @@ from model.pruning import semantic_confidence
 from model.testing import make_synthetic_batch
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_intra_op_thread():
+    """These small models gain little from a second thread, and on a busy 2-core machine OpenMP
+    barriers stall (a step measured 10x slower with 2 threads than with 1): pin one, restore after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def tiny_step():
     """One training forward/backward of the unmodified ``tiny`` preset on a 0.5 m label grid."""
@@ -107,3 +117,23 @@ def test_temporal_state_and_scene_reset(small):
     torch.testing.assert_close(cont.detection.logits[1], fresh.detection.logits[1])
     with pytest.raises(ValueError, match="batch size|samples"):
         model(make_synthetic_batch(cfg, batch_size=1, seed=2), prev_state=first.state)
+
+
+def test_neck_tokens_sit_on_their_bev_columns():
+    from datatools.grid import DEFAULT_GRID, GridSpec
+    from model.gaussians import GaussianSet
+    from model.neck import SparseNeck
+
+    grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
+    neck = SparseNeck(8, grid, 1.0)
+    means = torch.tensor([[[10.3, -20.6, 0.2], [-33.0, 7.9, -3.0], [40.1, 40.2, 2.5]]])
+    n = means.shape[1]
+    gs = GaussianSet(means, torch.ones(1, n, 3), torch.tensor([1.0, 0, 0, 0]).repeat(1, n, 1), torch.ones(1, n),
+                     torch.zeros(1, n, 16), torch.randn(1, n, 8))
+    tokens = neck(gs)
+    pos = tokens.positions[0][tokens.mask[0]]
+    dist = (pos[:, None, :2] - means[0, None, :, :2]).norm(dim=-1)              # (tokens, Gaussians)
+    # Each Gaussian has a token on its own 4 m column (the strided convs also dilate around it, as
+    # regular sparse convolutions do) and no token lies beyond that dilation.
+    assert float(dist.min(dim=0).values.max()) <= 2.0 * 2 ** 0.5
+    assert float(dist.min(dim=1).values.max()) <= 8.0

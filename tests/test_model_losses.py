@@ -34,6 +34,16 @@ _GATES = {
 }
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_intra_op_thread():
+    """These small models gain little from a second thread, and on a busy 2-core machine OpenMP
+    barriers stall (a step measured 10x slower with 2 threads than with 1): pin one, restore after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def run():
     cfg = build_config("tiny", {"model.num_gaussians": "1024", "model.label_grid.voxel_size": "1,1,1",

@@ -11,11 +11,22 @@ from model.label_pool import pool_factor, pool_labels
 from model.testing import make_synthetic_batch
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_intra_op_thread():
+    """These small models gain little from a second thread, and on a busy 2-core machine OpenMP
+    barriers stall (a step measured 10x slower with 2 threads than with 1): pin one, restore after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.mark.slow
 def test_overfit_one_sample_within_a_cpu_minute():
     torch.manual_seed(0)
-    cfg = build_config("tiny", {"model.num_gaussians": "2048", "model.label_grid.voxel_size": "1,1,1",
-                                "model.image_size": "64,96"})
+    # A 2 m prediction grid pooled from 1 m labels keeps each step well under a second on one core.
+    cfg = build_config("tiny", {"model.num_gaussians": "1024", "model.label_grid.voxel_size": "1,1,1",
+                                "model.grid.voxel_size": "2,2,2", "model.image_size": "64,96"})
     batch = make_synthetic_batch(cfg, batch_size=1, seed=0)
     model = build_model(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
@@ -32,7 +43,7 @@ def test_overfit_one_sample_within_a_cpu_minute():
         return float((waypoints[..., :2] - batch.ego_future[..., :2]).norm(dim=-1).mean())
 
     first = None
-    for _ in range(20):
+    for _ in range(15):
         out = model(batch)
         if first is None:
             first = (iou(out.occupancy), l2(out.waypoints.detach()))
