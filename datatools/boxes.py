@@ -123,7 +123,7 @@ def _box_hits(points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: np.
         reach = np.sqrt(radius2[b] + 1e-9) + 1e-9
         lo = int(np.searchsorted(xs, center[b, 0] - reach, side="left"))
         hi = int(np.searchsorted(xs, center[b, 0] + reach, side="right"))
-        cand = np.sort(order[lo:hi])
+        cand = order[lo:hi]
         d = p[cand] - center[b]
         near = cand[(d * d).sum(axis=1) <= radius2[b] + 1e-9]
         if len(near) == 0:

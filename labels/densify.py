@@ -65,15 +65,16 @@ def voxel_downsample(points: np.ndarray, cell: float, *attributes: np.ndarray) -
     """
     if cell <= 0 or len(points) == 0:
         return (np.asarray(points, np.float32), *attributes)
-    p = np.asarray(points, np.float64)
-    key3 = np.floor(p / cell).astype(np.int64)
+    p = np.asarray(points, np.float32)
+    key3 = np.floor(p * np.float32(1.0 / cell)).astype(np.int32)
     key3 -= key3.min(axis=0)
-    span = key3.max(axis=0) + 1
-    key = (key3[:, 0] * span[1] + key3[:, 1]) * span[2] + key3[:, 2]
+    span = key3.max(axis=0).astype(np.int64) + 1
+    key = (key3[:, 0].astype(np.int64) * span[1] + key3[:, 1]) * span[2] + key3[:, 2]
     order = np.argsort(key)
-    starts = np.flatnonzero(np.r_[True, np.diff(key[order]) != 0])
+    sorted_key = key[order]
+    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
     counts = np.diff(np.r_[starts, len(order)])
-    mean = np.add.reduceat(p[order], starts, axis=0) / counts[:, None]
+    mean = np.add.reduceat(p[order], starts, axis=0, dtype=np.float64) / counts[:, None]
     first = np.minimum.reduceat(order, starts)  # the cell's first point in input order, whatever the sort
     return (mean.astype(np.float32), *(np.asarray(a)[first] for a in attributes))
 
@@ -140,11 +141,13 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int, threads: i
 
 
 def density_trim(densities: np.ndarray, density_quantile: float) -> np.ndarray:
-    """``(V,)`` bool: vertices kept by SurroundOcc's trim (density at or above the quantile)."""
+    """``(V,)`` bool: vertices kept by SurroundOcc's trim (density at or above the quantile of the
+    finite densities; infinite ones, points kept as they are, always stay)."""
     densities = np.asarray(densities)
-    if density_quantile <= 0 or len(densities) == 0:
+    finite = np.isfinite(densities)
+    if density_quantile <= 0 or not finite.any():
         return np.ones(len(densities), bool)
-    return densities >= np.quantile(densities, density_quantile)
+    return ~finite | (densities >= np.quantile(densities[finite], density_quantile))
 
 
 def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, density_quantile: float,
@@ -188,7 +191,8 @@ def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: flo
         return out
     lows = {i: np.asarray(clouds[i][0], np.float64).min(axis=0) for i in todo}
     extent = max(float(np.ptp(np.asarray(clouds[i][0], np.float64), axis=0).max()) for i in todo)
-    pitch = extent * 1.5 + 8.0 * cell + 2.0  # gaps wide enough that the surfaces do not touch
+    gap = 8.0 * cell + 2.0  # wide enough that the surfaces of neighbours do not touch
+    pitch = extent + gap
     cols = int(np.ceil(np.sqrt(len(todo))))
     offsets = {i: np.array([(k % cols) * pitch, (k // cols) * pitch, 0.0]) - lows[i] for k, i in enumerate(todo)}
     pts = np.concatenate([np.asarray(clouds[i][0], np.float64) + offsets[i] for i in todo])
@@ -203,7 +207,7 @@ def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: flo
             pcd, depth=int(depth), n_threads=n_threads)
     vertices = np.asarray(mesh.vertices)
     densities = np.asarray(densities)
-    slot = np.floor((vertices[:, :2] + pitch * 0.25) / pitch).astype(np.int64)
+    slot = np.floor((vertices[:, :2] + gap / 2) / pitch).astype(np.int64)
     slot_id = slot[:, 1] * cols + slot[:, 0]
     for k, i in enumerate(todo):
         sel = slot_id == k

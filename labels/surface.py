@@ -91,7 +91,18 @@ def crop_box(config: OccConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _inside(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    return np.all((points >= lo) & (points < hi), axis=1)
+    keep = (points[:, 0] >= lo[0]) & (points[:, 0] < hi[0])
+    for a in (1, 2):
+        keep &= (points[:, a] >= lo[a]) & (points[:, a] < hi[a])
+    return keep
+
+
+def _moved(target_from_source: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` float32 points through a rigid transform, in float32 (scene-frame coordinates stay
+    within a few hundred metres, where float32 keeps a tenth of a millimetre); ``(N, 3)`` float32."""
+    r = target_from_source[:3, :3].astype(np.float32)
+    t = target_from_source[:3, 3].astype(np.float32)
+    return np.asarray(points, np.float32) @ r.T + t
 
 
 def _in_enlarged_box(local: np.ndarray, size: np.ndarray, config: OccConfig) -> np.ndarray:
@@ -200,13 +211,14 @@ def _default_surface(aggregate: SceneAggregate, meshes: SceneMeshes, kb: Keyfram
     ego_from_scene = kb.keyframe.ego_from_global @ invert_transform(aggregate.scene_from_global)
     lo, hi = crop_box(config)
     placed = place_objects(aggregate, kb, config, meshes.object_labelled, meshes.object_samples)
-    vertices = transform_points(ego_from_scene, meshes.static_vertices)
+    vertices = _moved(ego_from_scene, meshes.static_vertices)
     inside = _inside(vertices, lo, hi)
     vertices, densities = vertices[inside], meshes.static_densities[inside]
     # SurroundOcc trims the lowest-density vertices of each keyframe's own mesh; the same quantile
     # over the shared mesh's vertices inside this keyframe's crop keeps that meaning.
     vertices = vertices[density_trim(densities, config.density_quantile)]
-    samples = np.concatenate([vertices, transform_points(ego_from_scene, meshes.static_points), placed.samples])
+    points = _moved(ego_from_scene, meshes.static_points)
+    samples = np.concatenate([vertices, points[_inside(points, lo, hi)], placed.samples.astype(np.float32)])
     samples = samples[_inside(samples, lo, hi)]
     keep = _inside(placed.points, lo, hi)
     return KeyframeSurface(kb, ego_from_scene, samples, placed.points[keep].astype(np.float32),
