@@ -1,0 +1,143 @@
+"""Benchmark of ``build-occ`` on nuScenes-sized synthetic scenes; prints one JSON object per line,
+one per mode and worker count.
+
+The data is the synthetic generator's bench preset (``NUSCENES_SIZED``: 40 keyframes, 9 sweeps
+between them, about 35k points a sweep), with ``--scenes`` scenes (default 2, so that 2 workers have
+a scene each; cameras off: occupancy does not read them). It is generated once into ``--data``.
+
+Each measurement runs in a fresh process into a fresh label store:
+
+- ``default`` mode, every keyframe of every scene, for each ``--workers`` count;
+- ``faithful`` mode (SurroundOcc's Poisson of the whole merged cloud per keyframe), the first
+  ``--faithful-keyframes`` keyframes of each scene (every sweep is still aggregated), since one
+  faithful keyframe costs minutes.
+
+Fields: ``mode``, ``workers``, ``seconds_per_keyframe`` (worker-seconds per keyframe: each scene's
+aggregation spread over all its keyframes plus its per-keyframe work; for the faithful mode this
+extrapolates the built keyframes to the whole scene), ``wall_seconds``, ``keyframes``,
+``keyframes_per_second`` (throughput of the run), ``peak_rss_mib`` (largest peak resident memory
+of a worker process; with one worker the run's own process), per-stage seconds, and the machine.
+``--extras`` also builds the other label groups (masks, flow, future, ...), off by default: this
+measures the occupancy labels.
+
+Run: ``.venv/bin/python bench/build_occ.py [--workers 1,2] [--faithful-keyframes 1] [--data DIR]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _ensure_data(data: Path, scenes: int) -> Path:
+    from datatools.synth import NUSCENES_SIZED, generate
+
+    config = dataclasses.replace(NUSCENES_SIZED, scenes=scenes, cameras=False, val_scenes=None)
+    stamp = data / "bench_config.json"
+    want = json.dumps({"scenes": scenes, "samples": config.samples, "sweeps": config.sweeps_per_keyframe,
+                       "azimuth_steps": config.lidar.azimuth_steps, "seed": config.seed})
+    if stamp.is_file() and stamp.read_text() == want:
+        return data
+    t = time.perf_counter()
+    print(f"generating {scenes} nuScenes-sized synthetic scene(s) into {data} ...", file=sys.stderr, flush=True)
+    generate(config, data, progress=False, overwrite=True)
+    stamp.write_text(want)
+    print(f"  done in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+    return data
+
+
+def _child(args: argparse.Namespace) -> None:
+    """One measurement, in its own process: build, then print the raw summary as JSON."""
+    from labels.build import build_occ
+    from labels.config import OccConfig
+
+    t = time.perf_counter()
+    summary = build_occ(OccConfig(mode=args.mode), args.data, "v1.0-synth", args.out, workers=args.workers,
+                        keyframe_limit=args.keyframe_limit, extras=args.extras, progress=False)
+    wall = time.perf_counter() - t
+    import resource
+
+    scenes = []
+    for r in summary.scenes:
+        scenes.append({"keyframes_built": r.num_keyframes, "timing": r.timing.to_dict(), "peak_rss_mib": r.peak_rss_mib,
+                       "status": r.status, "problems": len(r.problems)})
+    print(json.dumps({"wall": wall, "scenes": scenes,
+                      "self_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+
+
+def _measure(mode: str, workers: int, data: Path, work: Path, keyframe_limit: int | None, extras: bool,
+             keyframes_per_scene: int) -> dict:
+    out = work / f"{mode}-w{workers}"
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, __file__, "--child", "--mode", mode, "--workers", str(workers), "--data", str(data),
+           "--out", str(out)] + (["--keyframe-limit", str(keyframe_limit)] if keyframe_limit else []) + \
+        (["--extras"] if extras else [])
+    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    if run.returncode != 0:
+        raise RuntimeError(f"{mode} x{workers} failed:\n{run.stderr[-3000:]}")
+    raw = json.loads(run.stdout.strip().splitlines()[-1])
+    built = sum(s["keyframes_built"] for s in raw["scenes"])
+    worker_seconds = 0.0
+    stages: dict[str, float] = {}
+    for s in raw["scenes"]:
+        t = s["timing"]
+        share = s["keyframes_built"] / keyframes_per_scene  # aggregation belongs to all keyframes of the scene
+        worker_seconds += t["aggregate"] * share + (t["total"] - t["aggregate"])
+        for k, v in t.items():
+            stages[k] = stages.get(k, 0.0) + v
+    rss = max([s["peak_rss_mib"] for s in raw["scenes"]] + ([raw["self_rss_mib"]] if workers == 1 else []))
+    return {"mode": mode, "workers": workers, "seconds_per_keyframe": round(worker_seconds / built, 3),
+            "wall_seconds": round(raw["wall"], 2), "keyframes": built,
+            "keyframes_per_second": round(built / raw["wall"], 3), "peak_rss_mib": round(rss, 1),
+            "scenes": len(raw["scenes"]), "keyframes_per_scene": keyframes_per_scene,
+            "keyframe_limit": keyframe_limit, "extras": extras,
+            "stage_seconds": {k: round(v, 2) for k, v in stages.items()},
+            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", type=Path, default=REPO / "bench_out" / "synth_nuscenes_sized")
+    p.add_argument("--work", type=Path, default=REPO / "bench_out" / "build_occ")
+    p.add_argument("--scenes", type=int, default=2)
+    p.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    p.add_argument("--faithful-keyframes", type=int, default=1, help="faithful mode: keyframes per scene (0: skip)")
+    p.add_argument("--modes", default="default,faithful")
+    p.add_argument("--extras", action="store_true", help="also build the other label groups")
+    # internal: one measurement in a child process
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--mode", default="default", help=argparse.SUPPRESS)
+    p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    p.add_argument("--keyframe-limit", type=int, default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        args.workers = int(args.workers)
+        _child(args)
+        return
+    data = _ensure_data(args.data, args.scenes)
+    from datatools.synth import NUSCENES_SIZED
+
+    args.work.mkdir(parents=True, exist_ok=True)
+    for mode in args.modes.split(","):
+        limit = None
+        if mode == "faithful":
+            if args.faithful_keyframes <= 0:
+                continue
+            limit = args.faithful_keyframes
+        for w in (int(v) for v in args.workers.split(",")):
+            print(json.dumps(_measure(mode, w, data, args.work, limit, args.extras, NUSCENES_SIZED.samples)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
