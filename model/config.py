@@ -206,7 +206,8 @@ class LossConfig:
     Attributes:
         occ_weight / occ_lovasz_weight: occupancy cross-entropy and Lovász-softmax.
         occ_class_weights: cross-entropy weights of the 17 predicted classes in the order
-            ``1..16, empty``; empty tuple = all 1.
+            ``1..16, empty``; empty tuple = all 1 (derive them from a label store's class counts with
+            ``model.occupancy_loss.class_weights_from_counts``).
         use_camera_mask: restrict occupancy losses to ``mask_camera`` where the sample has one.
         det_cls_weight / det_box_weight: detection focal and L1 terms.
         det_velocity_weight: weight of the velocity components inside the box L1.

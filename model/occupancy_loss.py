@@ -14,6 +14,7 @@ for weighted means). A sample without supervised voxels gets 0 and ``has = False
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -22,7 +23,8 @@ from torch import Tensor
 from datatools.supervision import OCC_UNKNOWN
 from model.occupancy import EMPTY_CHANNEL, NUM_OCC_CHANNELS
 
-__all__ = ["OccupancyLossValues", "occupancy_loss", "lovasz_softmax", "lovasz_softmax_reference"]
+__all__ = ["OccupancyLossValues", "occupancy_loss", "lovasz_softmax", "lovasz_softmax_reference",
+           "class_weights_from_counts"]
 
 
 @dataclass(frozen=True)
@@ -124,3 +126,25 @@ def lovasz_softmax_reference(probs: Tensor, target: Tensor) -> Tensor:
         grad = torch.cat([jac_t[:1], jac_t[1:] - jac_t[:-1]])
         losses.append((e * grad).sum())
     return torch.stack(losses).mean()
+
+
+def class_weights_from_counts(counts: list[int] | tuple[int, ...], c: float = 1.02) -> tuple[float, ...]:
+    """Cross-entropy weights for ``loss.occ_class_weights`` from label voxel counts.
+
+    ENet's rule ``w = 1 / ln(c + f)`` with ``f`` the class frequency, rescaled to mean 1 (frequent
+    classes get weights near 1/ln(c + 1), rare ones up to 1/ln(c)).
+
+    Args:
+        counts: 17 voxel counts in the order of the predicted channels (ids 1..16, then empty 17),
+            e.g. summed over a label store's training split.
+    Returns:
+        17 weights.
+    """
+    if len(counts) != 17:
+        raise ValueError(f"need 17 counts (classes 1..16, empty), got {len(counts)}")
+    total = float(sum(counts))
+    if total <= 0:
+        raise ValueError("counts sum to zero")
+    raw = [1.0 / math.log(c + n / total) for n in counts]
+    mean = sum(raw) / len(raw)
+    return tuple(w / mean for w in raw)

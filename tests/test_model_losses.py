@@ -254,3 +254,16 @@ def test_future_representation_term_from_future_observations(run):
     assert g[:, 1].abs().sum() > 0
     ref1 = type(ref)(ref.gaussians, torch.tensor([[False, False], [True, True]]))
     assert compute_losses(out, batch, cfg, future_reference=ref1).future_representation.samples == 1
+
+
+def test_class_weights_from_counts():
+    from model.occupancy_loss import class_weights_from_counts
+
+    counts = [10] * 16 + [10_000]
+    w = class_weights_from_counts(counts)
+    assert len(w) == 17 and abs(sum(w) / 17 - 1) < 1e-9
+    assert w[16] < w[0] and w[0] == w[5]                 # frequent empty weighs less than rare classes
+    cfg = build_config("tiny", {"loss.occ_class_weights": ",".join(f"{x:.6f}" for x in w)})
+    assert len(cfg.loss.occ_class_weights) == 17
+    with pytest.raises(ValueError, match="17 counts"):
+        class_weights_from_counts([1, 2])
