@@ -20,7 +20,12 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from model.quaternion import normalize_quaternion, quaternion_multiply, quaternion_to_matrix
+from model.quaternion import (
+    matrix_to_quaternion,
+    normalize_quaternion,
+    quaternion_multiply,
+    quaternion_to_matrix,
+)
 
 __all__ = ["GaussianSet", "NUM_SEMANTIC_CLASSES", "uniform_unit_means"]
 
@@ -108,8 +113,6 @@ def _matrix_to_quaternion_batch(r: Tensor) -> Tensor:
     """Differentiable rotation ``(B, 3, 3)`` -> quaternion ``(B, 4)`` for the rigid transforms we
     meet (ego motions: mostly yaw). Uses the trace branch where it is well conditioned and falls back
     to the general method otherwise."""
-    from model.quaternion import matrix_to_quaternion
-
     trace = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
     ok = trace > -0.9
     if bool(ok.all()):

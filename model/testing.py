@@ -202,7 +202,10 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
         return torch.as_tensor(np.stack(out[name]), dtype=torch.bool)
 
     b = batch_size
-    tile = lambda a: torch.as_tensor(np.repeat(a[None], b, axis=0), dtype=torch.float32)  # noqa: E731
+
+    def tile(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.repeat(a[None], b, axis=0), dtype=torch.float32)
+
     return Batch(
         images=f32("images"), img_from_ego=tile(img_from_ego), intrinsics=tile(ks), ego_from_cam=tile(ego_from_cam),
         prev_ego_from_ego=f32("prev"), is_first=torch.ones(b, dtype=torch.bool),
