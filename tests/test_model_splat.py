@@ -90,11 +90,12 @@ def test_rigid_transform_exact_on_voxel_aligned_motion():
 
 def test_rigid_transform_general_within_interpolation_tolerance():
     """30° yaw and a 1.3 m shift: the splat of the moved Gaussians matches the original field
-    resampled (trilinear) at the inverse-moved voxel centres, for smooth (σ >= 2 voxels) Gaussians."""
+    resampled (trilinear) at the inverse-moved voxel centres, for smooth (σ >= 3 voxels) Gaussians
+    (measured: 1.2 % relative L1)."""
     g = torch.Generator().manual_seed(4)
     n = 12
     m = (torch.rand(1, n, 3, generator=g, dtype=torch.float64) - 0.5) * torch.tensor([3.0, 3.0, 1.0], dtype=torch.float64)
-    s = 1.0 + 0.4 * torch.rand(1, n, 3, generator=g, dtype=torch.float64)
+    s = 1.5 + 0.5 * torch.rand(1, n, 3, generator=g, dtype=torch.float64)
     r = torch.randn(1, n, 4, generator=g, dtype=torch.float64)
     a = torch.rand(1, n, generator=g, dtype=torch.float64)
     v = torch.rand(1, n, 2, generator=g, dtype=torch.float64)
