@@ -221,9 +221,10 @@ class LossConfig:
         flow_weight: optional direct supervision of Gaussian flow by the label's voxel flow (not in
             the paper; 0 by default).
         focal_alpha / focal_gamma: focal-loss parameters of detection and map classification.
-        future_labels_in_future_frame: future labels are in each future keyframe's own ego frame
-            (the predicted Gaussians are moved there by the planned waypoints); False: in the
-            current ego frame (the planned transform is then not applied to the loss).
+        future_labels_in_future_frame: False (default, what ``build-occ`` writes): future labels are
+            resampled into the current ego frame, and the predicted Gaussians are compared after
+            ``T_true @ T_plan^-1`` (identity for a perfect plan, so planning errors cost future
+            loss); True: labels in each future keyframe's own frame, compared in the planned frame.
     """
 
     occ_weight: float = 1.0
@@ -246,7 +247,7 @@ class LossConfig:
     flow_weight: float = 0.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
-    future_labels_in_future_frame: bool = True
+    future_labels_in_future_frame: bool = False
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from torch import Tensor
 from model.gaussians import GaussianSet
 from model.quaternion import invert_rigid, rigid_from_xy_yaw
 
-__all__ = ["to_planned_frames", "to_frames"]
+__all__ = ["to_planned_frames", "to_frames", "planned_in_true_current"]
 
 
 def to_planned_frames(future: tuple[GaussianSet, ...], waypoints: Tensor) -> tuple[GaussianSet, ...]:
@@ -39,3 +39,22 @@ def to_frames(future: tuple[GaussianSet, ...], future_ego_from_ego: Tensor) -> t
     """
     fut_from_cur = invert_rigid(future_ego_from_ego)
     return tuple(g.transformed(fut_from_cur[:, k]) for k, g in enumerate(future))
+
+
+def planned_in_true_current(planned: tuple[GaussianSet, ...], true_waypoints: Tensor) -> tuple[GaussianSet, ...]:
+    """Planned-frame Gaussians brought back to the current frame through the *true* future pose.
+
+    The label store resamples future occupancy into the current ego frame (README, ``future.npz``).
+    Comparing those labels with ``T_true_k @ T_plan_k^-1 @ r^{T+k}`` keeps the paper's objective:
+    a perfect plan makes the transform the identity, and any planning error displaces the
+    predicted scene against its labels, so the loss gradient still reaches the waypoints.
+
+    Args:
+        planned: ``F`` sets in their planned future frames (:func:`to_planned_frames`).
+        true_waypoints: ``(B, F, 3)`` ground-truth ``[x, y, yaw]`` in the current ego frame (the
+            same convention as the planned waypoints).
+    Returns:
+        ``F`` sets in the current ego frame as the labels see it.
+    """
+    cur_from_fut = rigid_from_xy_yaw(true_waypoints)
+    return tuple(g.transformed(cur_from_fut[:, k]) for k, g in enumerate(planned))

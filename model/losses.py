@@ -39,6 +39,7 @@ from model.batch import Batch
 from model.config import GaussianADConfig
 from model.detection_loss import BoxMatch, detection_loss_sample, match_boxes
 from model.flow_loss import flow_loss_sample
+from model.future import planned_in_true_current
 from model.gaussians import GaussianSet
 from model.label_pool import pool_factor, pool_labels
 from model.map_loss import map_loss_sample
@@ -202,7 +203,10 @@ def compute_losses(output: ModelOutput, batch: Batch, cfg: GaussianADConfig,
                                                           batch.ego_future_mask[i], lc.plan_yaw_weight))
 
     # Future scene against future labels.
-    future_sets = output.future_planned if lc.future_labels_in_future_frame else output.future_current
+    # Our label store holds future occupancy in the current ego frame; the planned Gaussians are
+    # brought back through the true future pose so the plan still shapes the loss.
+    future_sets = (output.future_planned if lc.future_labels_in_future_frame
+                   else planned_in_true_current(output.future_planned, batch.ego_future.to(output.waypoints.dtype)))
     if (lc.future_occ_weight or lc.future_lovasz_weight) and bool(sup.future_occupancy.any()):
         steps = min(len(future_sets), batch.future_semantics.shape[1])
         per_sample: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(b)]

@@ -4,7 +4,7 @@ Each sample is a simple world seen from an ego car driving along +x: a flat grou
 ``|y| < 7`` m, sidewalk to 10 m, terrain beyond), two building blocks, and a few cars and
 pedestrians with constant velocities. Everything is derived from that one world so the fields
 agree: occupancy (below-ground voxels are 0 ignore, free space 17), a camera mask (the 80 m square
-around the ego), box flow, future occupancy in each future ego frame with its pose, boxes and agent
+around the ego), box flow, future occupancy resampled into the current ego frame (as the label store writes it) with its pose, boxes and agent
 futures, some of the lane dividers and road boundaries and a pedestrian crossing (closed polygon), ego future
 and history, the driving command, six cameras in the nuScenes layout. Images are fixed noise (the
 model can only learn the scene through its parameters, which is what overfitting needs).
@@ -139,10 +139,10 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
             x, y = x + v_ego * 0.5 * math.cos(yaw_mid), y + v_ego * 0.5 * math.sin(yaw_mid)
             yaw_e = yaw_e + 0.5 * omega
             pose = _pose(x, y, yaw_e)                                   # ego_t <- ego_t+k
-            pts = centres @ pose[:3, :3].T + pose[:3, 3]
             c_k = c_arr.copy()
             c_k[:, :2] += v_arr * 0.5 * k
-            fut_occ.append(_label_points(pts, c_k, s_arr, y_arr, cls_arr))
+            # Future labels in the current ego frame, as the label store writes them.
+            fut_occ.append(_label_points(centres, c_k, s_arr, y_arr, cls_arr))
             fut_pose.append(pose)
             ego_future.append([x, y, yaw_e])
         lateral = ego_future[-1][1]
