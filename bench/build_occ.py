@@ -17,6 +17,9 @@ aggregation spread over all its keyframes plus its per-keyframe work; for the fa
 extrapolates the built keyframes to the whole scene), ``wall_seconds``, ``keyframes``,
 ``keyframes_per_second`` (throughput of the run), ``peak_rss_mib`` (largest peak resident memory
 of a worker process; with one worker the run's own process), per-stage seconds, and the machine.
+``cpu_seconds_per_keyframe`` is the CPU time of the run (all its processes) per built keyframe (for
+the faithful mode it includes the whole scenes' aggregation), and ``load_average_before`` the
+machine's 1-minute load when the measurement started: on a shared machine, read both.
 ``--extras`` also builds the other label groups (masks, flow, future, ...), off by default: this
 measures the occupancy labels.
 
@@ -59,20 +62,26 @@ def _ensure_data(data: Path, scenes: int) -> Path:
 
 def _child(args: argparse.Namespace) -> None:
     """One measurement, in its own process: build, then print the raw summary as JSON."""
+    import resource
+
     from labels.build import build_occ
     from labels.config import OccConfig
 
-    t = time.perf_counter()
+    def cpu() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    t, c = time.perf_counter(), cpu()
+    load = os.getloadavg()[0]
     summary = build_occ(OccConfig(mode=args.mode), args.data, "v1.0-synth", args.out, workers=args.workers,
                         keyframe_limit=args.keyframe_limit, extras=args.extras, progress=False)
-    wall = time.perf_counter() - t
-    import resource
+    wall, cpu_s = time.perf_counter() - t, cpu() - c
 
     scenes = []
     for r in summary.scenes:
         scenes.append({"keyframes_built": r.num_keyframes, "timing": r.timing.to_dict(), "peak_rss_mib": r.peak_rss_mib,
                        "status": r.status, "problems": len(r.problems)})
-    print(json.dumps({"wall": wall, "scenes": scenes,
+    print(json.dumps({"wall": wall, "cpu": cpu_s, "load_before": load, "scenes": scenes,
                       "self_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
 
 
@@ -100,6 +109,7 @@ def _measure(mode: str, workers: int, data: Path, work: Path, keyframe_limit: in
     return {"mode": mode, "workers": workers, "seconds_per_keyframe": round(worker_seconds / built, 3),
             "wall_seconds": round(raw["wall"], 2), "keyframes": built,
             "keyframes_per_second": round(built / raw["wall"], 3), "peak_rss_mib": round(rss, 1),
+            "cpu_seconds_per_keyframe": round(raw["cpu"] / built, 3), "load_average_before": round(raw["load_before"], 2),
             "scenes": len(raw["scenes"]), "keyframes_per_scene": keyframes_per_scene,
             "keyframe_limit": keyframe_limit, "extras": extras,
             "stage_seconds": {k: round(v, 2) for k, v in stages.items()},

@@ -14,6 +14,7 @@ the same :class:`~labels.scene_task.SceneTask` values and hand each :class:`Scen
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Optional
@@ -35,6 +36,19 @@ def run_inline(tasks: list[SceneTask], on_result: ResultFn, on_keyframe: Optiona
         on_result(run_scene_task(task, on_keyframe))
 
 
+def _limit_threads(threads: int) -> None:
+    """Worker initializer: at most ``threads`` OpenMP / BLAS threads in this process, so that N
+    workers do not each start a thread per core. Labels do not depend on it: normals are computed
+    per point and Poisson runs on its own pinned thread count."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)  # libraries loaded from now on
+    try:
+        from threadpoolctl import threadpool_limits  # libraries already loaded, when it is installed
+    except ImportError:
+        return
+    threadpool_limits(threads)
+
+
 def _context():
     return mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
 
@@ -54,7 +68,10 @@ def run_process_pool(tasks: list[SceneTask], workers: int, on_result: ResultFn, 
     attempts: dict[str, int] = {}
     while pending:
         broken: list[SceneTask] = []
-        with ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=_context()) as pool:
+        n = max(1, min(workers, len(pending)))
+        threads = max(1, (os.cpu_count() or 1) // n)
+        with ProcessPoolExecutor(max_workers=n, mp_context=_context(), initializer=_limit_threads,
+                                 initargs=(threads,)) as pool:
             futures = {pool.submit(fn, task): task for task in pending}
             for fut in as_completed(futures):
                 task = futures[fut]
