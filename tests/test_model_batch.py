@@ -65,13 +65,13 @@ def test_synthetic_labels_agree_with_boxes_and_poses(cfg, batch):
         hit = inside >= 0
         expect = np.where(labels[inside[hit]] == 0, 4, 7)
         assert hit.sum() > 0 and np.array_equal(occ.reshape(-1)[hit], expect)
-        # future step 2: boxes moved by their velocity, seen from the future ego (pose ego_t <- ego_t+k).
+        # future step 2: boxes moved by their velocity, labelled in the current ego frame (as the
+        # label store resamples future occupancy); the pose ego_t <- ego_t+k matches the waypoint.
         k = 2
         pose = batch.future_ego_from_ego[b, k - 1].double().numpy()
         moved = boxes.copy()
         moved[:, :2] += batch.gt_velocity[b][valid].numpy() * 0.5 * k
-        in_current = centres @ pose[:3, :3].T + pose[:3, 3]
-        inside = points_in_boxes(in_current, moved[:, :3], moved[:, 3:6], moved[:, 6])
+        inside = points_in_boxes(centres, moved[:, :3], moved[:, 3:6], moved[:, 6])
         hit = inside >= 0
         fut = batch.future_semantics[b, k - 1].numpy().reshape(-1)
         assert hit.sum() > 0 and np.array_equal(fut[hit], np.where(labels[inside[hit]] == 0, 4, 7))
