@@ -395,6 +395,10 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
                                          **{t: f"{record[f'loss/{t}']:.3f}" for t in _BAR_TERMS
                                             if record[f"loss/{t}"] is not None}}, refresh=False)
                 window.reset()
+            if writer is not None and cfg.image_every and step % cfg.image_every == 0:
+                picture = _picture(output, batch, run.model)
+                if picture is not None:
+                    writer.add_image("train/prediction_vs_truth", picture, step, dataformats="HWC")
             if bar is not None:
                 bar.update(1)
 
@@ -427,6 +431,31 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
     return TrainSummary(steps=step, first_step=first_step, last_loss=last_loss, nonfinite_skips=skipped,
                         seconds=seconds, samples_per_s=done * samples_per_step / max(seconds, 1e-9),
                         checkpoint=last_ckpt, world_size=ctx.world_size)
+
+
+def _picture(output, batch: Batch, model_cfg: GaussianADConfig) -> Optional[np.ndarray]:
+    """Prediction versus truth (occupancy and plan) of the batch's first sample that has either
+    label, as an RGB image; None when no sample has one."""
+    from datatools.viz.compare import PredictionPair, render_prediction
+    from model.evaluate import upsample_labels
+
+    sup = batch.supervision
+    having = torch.nonzero(sup.occupancy | sup.planning, as_tuple=False)
+    if having.numel() == 0:
+        return None
+    i = int(having[0, 0])
+    grid = model_cfg.model.label_grid
+    has_occ, has_plan = bool(sup.occupancy[i]), bool(sup.planning[i])
+    pair = PredictionPair(
+        token=batch.tokens[i], grid=grid,
+        occ_pred=upsample_labels(output.occupancy[i].detach().cpu().numpy(), grid.shape).astype(np.uint8)
+        if has_occ else None,
+        occ_true=batch.occ_semantics[i].cpu().numpy().astype(np.uint8) if has_occ else None,
+        plan_pred=output.waypoints[i].detach().float().cpu().numpy() if has_plan else None,
+        plan_true=batch.ego_future[i].cpu().numpy() if has_plan else None,
+        plan_valid=batch.ego_future_mask[i].cpu().numpy() if has_plan else None,
+        command=int(batch.command[i]) if has_plan else -1)
+    return render_prediction(pair)
 
 
 def parameter_checksum(model: nn.Module) -> str:

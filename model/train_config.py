@@ -56,6 +56,8 @@ class TrainConfig:
         find_unused_parameters: DDP's flag; not needed because the loop makes every parameter take
             part in every step (see :mod:`model.distributed`).
         tensorboard: write TensorBoard event files beside ``metrics.jsonl``.
+        image_every: optimizer steps between prediction-versus-truth pictures in TensorBoard
+            (occupancy and plan of the batch's first sample; 0: none).
         deterministic: bitwise reproducible steps (so a resumed run's losses equal an uninterrupted
             run's exactly): ``torch.use_deterministic_algorithms`` and, on CPU, one intra-op thread,
             because threaded sparse scatter-adds sum in varying order. Slower; off by default.
@@ -90,6 +92,7 @@ class TrainConfig:
     device: str = "auto"
     find_unused_parameters: bool = False
     tensorboard: bool = True
+    image_every: int = 50
     deterministic: bool = False
 
     def __post_init__(self) -> None:
@@ -97,7 +100,7 @@ class TrainConfig:
         for name in ("steps", "batch_size", "accumulate", "log_every", "checkpoint_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 problems.append(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "max_nonfinite", "num_workers", "shuffle_buffer", "seed"):
+        for name in ("warmup_steps", "max_nonfinite", "num_workers", "shuffle_buffer", "seed", "image_every"):
             if getattr(self, name) < 0:
                 problems.append(f"train.{name} must be >= 0, got {getattr(self, name)}")
         if self.lr <= 0 or self.backbone_lr_mult < 0 or self.weight_decay < 0 or self.grad_clip < 0:

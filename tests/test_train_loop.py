@@ -33,7 +33,8 @@ def shard_dir(tmp_path_factory) -> Path:
 
 def _run(shard_dir: Path, out: Path, resume=None, **train_over) -> TrainRun:
     over = {"steps": STEPS, "batch_size": 2, "lr": 3e-3, "warmup_steps": 0, "log_every": 1, "checkpoint_every": 4,
-            "num_workers": 1, "shuffle_buffer": 8, "augment": False, "seed": 1, "deterministic": True}
+            "num_workers": 1, "shuffle_buffer": 8, "augment": False, "seed": 1, "deterministic": True,
+            "image_every": 4}
     over.update(train_over)
     return TrainRun(out=out, model=build_config("tiny", train_data.MICRO_OVERRIDES), train=build_train_config(over),
                     data=resolve_data_source(manifest=str(shard_dir / "manifest.json")), resume=resume, progress=False)
@@ -74,6 +75,18 @@ def test_training_lowers_the_loss_on_a_fixed_batch(shard_dir, first_run):
     assert float(l1.total) < 0.95 * float(l0.total), (float(l0.total), float(l1.total))
     for name in ("occupancy", "detection_cls", "detection_box", "map_cls", "planning", "future_occupancy"):
         assert float(getattr(l1, name).value) < float(getattr(l0, name).value), name
+
+
+@pytest.mark.slow
+def test_tensorboard_gets_prediction_versus_truth_pictures(first_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run, _ = first_run
+    events = EventAccumulator(str(run.out / "tensorboard"), size_guidance={"images": 0})
+    events.Reload()
+    images = events.Images("train/prediction_vs_truth")
+    assert [im.step for im in images] == [4, 8]
+    assert images[0].width > 200 and images[0].height > 200
 
 
 @pytest.mark.slow
