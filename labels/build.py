@@ -3,9 +3,10 @@
 One task per scene (:mod:`labels.scene_task`), run in this process (``workers=1``), a local process
 pool or Ray (:mod:`labels.executors`). A scene counts as finished when its ``scene.json`` exists
 with the same build key (configuration fingerprint, exports, keyframe limit) and its label files
-are there; everything else is (re)built. Labels do not depend on the number of workers or on the
-executor, and a run killed at any point and started again writes the same label files as an
-uninterrupted one.
+are there; everything else is (re)built. The manifest lists every finished scene of the store with
+that build key, whichever run built it, so a dataset built in parts has one whole manifest. Labels
+do not depend on the number of workers or on the executor, and a run killed at any point and
+started again writes the same label files as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -220,7 +221,19 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
         bar.close()
 
     ordered = [results[rec.name] for rec in records if rec.name in results]
-    manifest = manifest_dict(config, ordered, version=version, split=split, scenes_requested=scenes,
+    # The manifest lists every finished scene of the store with this build key, also those an earlier
+    # run built for another selection, so that building a dataset in parts leaves one whole manifest.
+    selected = {rec.name for rec in records}
+    listed = []
+    for name in src.scene_names():
+        if name in selected:
+            if name in results:
+                listed.append(results[name])
+        else:
+            earlier = _finished(out, name, key)
+            if earlier is not None:
+                listed.append(earlier)
+    manifest = manifest_dict(config, listed, version=version, split=split, scenes_requested=scenes,
                              exports=exports, keyframe_limit=keyframe_limit, build_key=key, code=code_version(),
                              extras=extras)
     path = write_manifest(out, manifest)

@@ -92,6 +92,11 @@ def test_output_does_not_depend_on_the_worker_count(synth_root, built, tmp_path)
     again = build_occ(FAST, synth_root, VERSION, out2, workers=2, progress=False)  # nothing left to do
     assert [r.status for r in again.scenes] == ["reused", "reused"]
     assert _label_files(out2) == _label_files(out)
+    part = build_occ(FAST, synth_root, VERSION, out2, scenes=["synth-0001"], workers=2, progress=False)
+    assert [r.scene for r in part.scenes] == ["synth-0001"]
+    whole = _manifest(out2)  # still lists the scene the earlier runs finished
+    assert whole["dataset"]["scenes_requested"] == ["synth-0001"]
+    assert {**whole, "dataset": None} == {**_manifest(out), "dataset": None}
 
 
 def _scene_part(files: dict[str, bytes], scene: str) -> dict[str, bytes]:
