@@ -43,3 +43,16 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory, synth_config) -> Path:
     root = tmp_path_factory.mktemp("synth") / "dataroot"
     generate(synth_config, root, progress=False)
     return root
+
+
+@pytest.fixture(scope="module")
+def one_intra_op_thread():
+    """Pin torch to one intra-op thread for a module, restored after: the small models of the tests
+    gain little from a second thread, and on a busy 2-core machine OpenMP barriers stall (a step
+    measured 10x slower with 2 threads than with 1)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
