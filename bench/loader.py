@@ -37,6 +37,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import label_groups  # noqa: E402
+
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from datatools.supervision import SUPERVISION_FLAGS  # noqa: E402
 from model.loader import StreamConfig, build_loader  # noqa: E402
@@ -54,24 +56,7 @@ def _label_arrays(rng: np.random.Generator) -> dict[str, dict[str, np.ndarray]]:
     sem[:, :, :6] = 11
     for x, y in rng.integers(10, 190, (30, 2)):
         sem[x:x + 9, y:y + 4, 6:10] = rng.choice([4, 7, 10])
-    n, m = 40, 30
-    return {
-        "labels": {"semantics": sem, "mask_lidar": (rng.random(shape) < 0.4).astype(np.uint8),
-                   "mask_camera": (sem != 17).astype(np.uint8), "flow": np.zeros((*shape, 3), np.float16)},
-        "future": {"future_tokens": np.array(["f" * 32] * 6, "<U32"), "future_valid": np.ones(6, np.uint8),
-                   "future_ego_from_ego": np.tile(np.eye(4), (6, 1, 1)),
-                   "future_semantics": np.stack([np.roll(sem, 2 * k, 0) for k in range(6)])},
-        "trajectory": {"ego_future": rng.normal(size=(6, 3)).astype(np.float32), "ego_future_valid": np.ones(6, np.uint8),
-                       "ego_history": rng.normal(size=(4, 3)).astype(np.float32),
-                       "ego_history_valid": np.ones(4, np.uint8), "ego_velocity": np.zeros(3, np.float32),
-                       "ego_acceleration": np.zeros(3, np.float32), "command": np.array(2, np.int64)},
-        "agents": {"boxes": rng.normal(size=(n, 7)).astype(np.float32), "velocity": np.zeros((n, 2), np.float32),
-                   "det_label": np.zeros(n, np.int64), "occ_label": np.full(n, 4, np.uint8),
-                   "instance": np.array(["i" * 32] * n, "<U32"), "num_lidar_pts": np.ones(n, np.int64),
-                   "visibility": np.full(n, 4, np.int64), "future": rng.normal(size=(n, 6, 2)).astype(np.float32),
-                   "future_valid": np.ones((n, 6), np.uint8)},
-        "map": {"polylines": rng.normal(size=(m, 20, 2)).astype(np.float32), "labels": np.zeros(m, np.int64)},
-    }
+    return label_groups(rng, sem, np.zeros((*shape, 3), np.float16))
 
 
 def _shards(work: Path, scenes: int, samples: int) -> Path:

@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from _common import peak_rss_mb
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,18 +37,6 @@ def _available_gb() -> float:
     except OSError:
         pass
     return 8.0
-
-
-def _peak_rss_mb() -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _child(preset: str, device_name: str, steps: int, mode: str, mem_limit_gb: float, threads: int) -> dict:
@@ -117,7 +107,7 @@ def _child(preset: str, device_name: str, steps: int, mode: str, mem_limit_gb: f
     if device.type == "cuda":
         res["peak_gpu_mem_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
         res["gpu"] = torch.cuda.get_device_name(device)
-    res["peak_rss_mb"] = round(_peak_rss_mb(), 1)
+    res["peak_rss_mb"] = round(peak_rss_mb(), 1)
     res["cpu_threads"] = torch.get_num_threads()
     return res
 

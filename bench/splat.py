@@ -26,6 +26,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import peak_rss_mb  # noqa: E402
+
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from model.config import paper_config  # noqa: E402
 from model.splat import gaussian_boxes, splat  # noqa: E402
@@ -50,18 +52,6 @@ def _reset_peak_rss() -> None:
         pass
 
 
-def _peak_rss_mb() -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -79,13 +69,13 @@ def measure(n: int, device: torch.device, repeats: int) -> dict:
         box_pairs = int((2 * radius + 1).prod(dim=-1).sum())
     upstream = None
     fwd, bwd = math.inf, math.inf
-    base_rss = _peak_rss_mb() if device.type == "cpu" else 0.0
+    base_rss = peak_rss_mb() if device.type == "cpu" else 0.0
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
         base_gpu = torch.cuda.memory_allocated(device)
     else:
         _reset_peak_rss()
-        base_rss = _peak_rss_mb()
+        base_rss = peak_rss_mb()
     for _ in range(repeats + 1):          # the first run warms up allocators and kernels
         for x in xs:
             x.grad = None
@@ -109,8 +99,8 @@ def measure(n: int, device: torch.device, repeats: int) -> dict:
         result["peak_mem_mb"] = round((torch.cuda.max_memory_allocated(device) - base_gpu) / 2**20, 1)
         result["field_mb"] = round(DEFAULT_GRID.num_voxels * 16 * 4 / 2**20, 1)
     else:
-        result["peak_rss_mb"] = round(_peak_rss_mb(), 1)
-        result["peak_rss_increase_mb"] = round(_peak_rss_mb() - base_rss, 1)
+        result["peak_rss_mb"] = round(peak_rss_mb(), 1)
+        result["peak_rss_increase_mb"] = round(peak_rss_mb() - base_rss, 1)
         result["field_mb"] = round(DEFAULT_GRID.num_voxels * 16 * 4 / 2**20, 1)
     return result
 
