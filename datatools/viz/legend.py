@@ -111,26 +111,29 @@ def _pad_to(img: np.ndarray, height: int | None = None, width: int | None = None
     return out
 
 
-def hstack(images: Sequence[np.ndarray], gap: int = 6) -> np.ndarray:
-    """Images side by side, top-aligned, padded to the tallest, ``gap`` pixels apart."""
-    height = max(i.shape[0] for i in images)
+def _stack(images: Sequence[np.ndarray], axis: int, gap: int) -> np.ndarray:
+    """Images along ``axis`` (1: side by side, top-aligned; 0: top to bottom, left-aligned), each
+    padded to the largest extent across that axis, ``gap`` pixels apart."""
+    across = 1 - axis
+    size = max(i.shape[across] for i in images)
+    pad = {"height": size} if axis == 1 else {"width": size}
+    gap_shape = (size, gap, 3) if axis == 1 else (gap, size, 3)
     parts: list[np.ndarray] = []
     for i, img in enumerate(images):
         if i:
-            parts.append(_pad_to(np.zeros((height, gap, 3), np.uint8)))
-        parts.append(_pad_to(img, height=height))
-    return np.concatenate(parts, axis=1)
+            parts.append(_pad_to(np.zeros(gap_shape, np.uint8)))
+        parts.append(_pad_to(img, **pad))
+    return np.concatenate(parts, axis=axis)
+
+
+def hstack(images: Sequence[np.ndarray], gap: int = 6) -> np.ndarray:
+    """Images side by side, top-aligned, padded to the tallest, ``gap`` pixels apart."""
+    return _stack(images, 1, gap)
 
 
 def vstack(images: Sequence[np.ndarray], gap: int = 6) -> np.ndarray:
     """Images top to bottom, left-aligned, padded to the widest, ``gap`` pixels apart."""
-    width = max(i.shape[1] for i in images)
-    parts: list[np.ndarray] = []
-    for i, img in enumerate(images):
-        if i:
-            parts.append(_pad_to(np.zeros((gap, width, 3), np.uint8)))
-        parts.append(_pad_to(img, width=width))
-    return np.concatenate(parts, axis=0)
+    return _stack(images, 0, gap)
 
 
 def grid(images: Sequence[np.ndarray], columns: int, gap: int = 6) -> np.ndarray:
