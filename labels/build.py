@@ -19,9 +19,9 @@ from typing import Optional
 
 from tqdm import tqdm
 
+from datatools.atomic_io import TMP_MARKER
 from datatools.errors import DataError
 from datatools.nuscenes_source import NuScenesSource
-from labels.atomic_io import TMP_MARKER
 from labels.config import OccConfig
 from labels.executors import EXECUTORS, run_inline, run_process_pool, run_ray
 from labels.export_surroundocc import EXPORT_NAME

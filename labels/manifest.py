@@ -26,8 +26,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Optional
 
+from datatools.atomic_io import write_json_atomic
 from datatools.supervision import SUPERVISION_FLAGS
-from labels.atomic_io import write_json_atomic
 from labels.config import OccConfig
 from labels.extras import extras_config
 from labels.scene_task import SCENE_RECORD, SceneResult

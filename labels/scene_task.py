@@ -28,12 +28,17 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from datatools.atomic_io import (
+    remove_stale_temporaries,
+    write_json_atomic,
+    write_npy_atomic,
+    write_npz_atomic,
+)
 from datatools.errors import DataError
 from datatools.geometry import invert_transform
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
 from labels.aggregate import aggregate_scene
-from labels.atomic_io import remove_stale_temporaries, write_json_atomic, write_npy_atomic, write_npz_atomic
 from labels.config import OccConfig
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
 from labels.extras import (

@@ -51,7 +51,7 @@ def _scan_grid(src, kf) -> np.ndarray:
 
 def _written(extras, folder):
     """The extras as the build writes them (atomic deterministic npz) and reads them back."""
-    from labels.atomic_io import write_npz_atomic
+    from datatools.atomic_io import write_npz_atomic
     from labels.extras import KeyframeExtras
 
     files = {}

@@ -11,11 +11,11 @@ import zipfile
 import numpy as np
 import pytest
 
+from datatools.atomic_io import npz_bytes, remove_stale_temporaries, write_npz_atomic
 from datatools.boxes import Boxes3D
 from datatools.grid import DEFAULT_GRID, GridSpec
 from datatools.supervision import OCC_UNKNOWN
 from labels.aggregate import enlarged_boxes
-from labels.atomic_io import npz_bytes, remove_stale_temporaries, write_npz_atomic
 from labels.config import OccConfig
 from labels.densify import (
     depth_for_cell,

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from datatools.atomic_io import write_npz_atomic
 from datatools.boxes import points_in_boxes_mask
 from datatools.errors import DataError
 from datatools.geometry import make_transform, transform_points, yaw_to_matrix
@@ -32,7 +33,6 @@ from datatools.synth.cameras import CAMERAS, render
 from datatools.synth.config import SynthConfig
 from datatools.synth.lidar import LidarScan, ego_from_lidar, scan
 from datatools.synth.mapgen import build_map, write_map_expansion, write_raster
-from datatools.synth.npz import save_npz
 from datatools.synth.summary import SynthSummary
 from datatools.synth.truth import truth_occupancy
 from datatools.synth.world import SceneWorld, World, build_world
@@ -287,7 +287,7 @@ def _write_keyframe(world: World, scene: SceneWorld, k: int, sc: LidarScan, sd_t
         frame = truth_occupancy(world, scene, ts, config.truth_grid)
         path = out / "truth" / scene.name / f"{sample_tokens[k]}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
-        save_npz(path, semantics=frame.semantics, flow=frame.flow)
+        write_npz_atomic(path, {"semantics": frame.semantics, "flow": frame.flow})
 
 
 def _scene_text(scene: SceneWorld) -> str:

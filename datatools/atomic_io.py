@@ -1,4 +1,4 @@
-"""Atomic, byte-deterministic file writing for the label store.
+"""Atomic, byte-deterministic file writing (label store, synthetic truth).
 
 Every file is written to a hidden temporary name in its target folder and renamed into place
 (``os.replace`` is atomic on POSIX), so a killed run leaves either the old file, the new one, or a
