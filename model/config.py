@@ -215,7 +215,10 @@ class LossConfig:
         motion_weight / motion_cls_weight: winner-takes-all regression and mode classification.
         plan_weight: trajectory L1 (GenAD's planning regression); plan_yaw_weight scales its yaw part.
         future_occ_weight / future_lovasz_weight: the future-scene objective against future labels.
-        future_repr_weight: against the representation from future observations (when given).
+        future_repr_weight: against the representation from future observations (the paper's
+            ``J_re``). 0 by default: the shards do not carry the future keyframes' images, so the
+            trainer has no reference to compare with; a caller that encodes future observations
+            (``GaussianAD.future_reference``) and passes them to ``compute_losses`` sets it.
         future_loss_steps: future steps (1-based) the future-scene terms supervise; all six by
             default, ``tiny`` takes the 1 s / 2 s / 3 s horizons (2, 4, 6) to halve the splatting.
         flow_weight: optional direct supervision of Gaussian flow by the label's voxel flow (not in
@@ -242,7 +245,7 @@ class LossConfig:
     plan_yaw_weight: float = 0.5
     future_occ_weight: float = 0.5
     future_lovasz_weight: float = 0.5
-    future_repr_weight: float = 0.5
+    future_repr_weight: float = 0.0
     future_loss_steps: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
     flow_weight: float = 0.0
     focal_alpha: float = 0.25

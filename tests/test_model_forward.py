@@ -21,6 +21,7 @@ def tiny_step():
     """One training forward/backward of the unmodified ``tiny`` preset on a 0.5 m label grid."""
     torch.manual_seed(0)
     cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, future_repr_weight=0.5))   # every term on
     model = build_model(cfg).train()
     batch = make_synthetic_batch(cfg, batch_size=1, seed=0)
     out = model(batch)

@@ -3,6 +3,7 @@ through the future-scene transform, and the pieces (Lovász, pooling, matching, 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -234,8 +235,10 @@ def test_flow_target_is_constant_velocity_of_the_label_voxel():
     assert flow_loss_sample(means[1:], disp[1:], sem, flow, grid, 0.5) is None
 
 
-def test_future_representation_term_from_future_observations(run):
+def test_future_representation_term_is_off_by_default_and_runs_when_weighted(run):
     cfg, batch, out, model = run
+    assert cfg.loss.future_repr_weight == 0.0    # the shards carry no future images (README)
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, future_repr_weight=0.5))
     images = batch.images[:, None].repeat(1, 2, 1, 1, 1, 1)          # two future keyframes' images
     proj = batch.img_from_ego[:, None].repeat(1, 2, 1, 1, 1)
     ref = model.future_reference(images, proj, torch.tensor([[True, True], [False, True]]))
