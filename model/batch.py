@@ -10,6 +10,7 @@ Fields (dtype, shape):
 - ``img_from_ego`` float32 ``(B, C, 4, 4)``: pixel-from-ego projection after augmentation
   (``K'`` padded to 4x4 @ ``cam_from_ego``); pixel ``(u, v)`` = column, row, pixel centres at integers.
 - ``intrinsics`` float32 ``(B, C, 3, 3)`` after augmentation; ``ego_from_cam`` float32 ``(B, C, 4, 4)``.
+- ``ego_from_lidar`` float32 ``(B, 4, 4)``: the LiDAR extrinsics (waypoints are LiDAR-origin positions).
 - ``prev_ego_from_ego`` float32 ``(B, 4, 4)``: previous keyframe's ego <- current ego (identity at a
   scene start); ``is_first`` bool ``(B,)``: first keyframe of its scene (temporal state reset).
 - ``occ_semantics`` int64 ``(B, X, Y, Z)``: 0 ignore, 1..16, 17 empty, 255 occupied of unknown class.
@@ -90,7 +91,7 @@ class Supervision:
 
 
 TENSOR_FIELDS: tuple[str, ...] = (
-    "images", "img_from_ego", "intrinsics", "ego_from_cam", "prev_ego_from_ego", "is_first",
+    "images", "img_from_ego", "intrinsics", "ego_from_cam", "ego_from_lidar", "prev_ego_from_ego", "is_first",
     "occ_semantics", "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego",
     "gt_boxes", "gt_velocity", "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask",
     "map_polylines", "map_labels", "map_mask", "ego_future", "ego_future_mask", "ego_history",
@@ -107,6 +108,7 @@ class Batch:
     img_from_ego: Tensor
     intrinsics: Tensor
     ego_from_cam: Tensor
+    ego_from_lidar: Tensor
     prev_ego_from_ego: Tensor
     is_first: Tensor
     occ_semantics: Tensor
@@ -173,6 +175,7 @@ class Batch:
         expect: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
             "img_from_ego": ((b, c, 4, 4), torch.float32), "intrinsics": ((b, c, 3, 3), torch.float32),
             "ego_from_cam": ((b, c, 4, 4), torch.float32), "prev_ego_from_ego": ((b, 4, 4), torch.float32),
+            "ego_from_lidar": ((b, 4, 4), torch.float32),
             "is_first": ((b,), torch.bool), "occ_semantics": ((b, x, y, z), torch.int64),
             "mask_camera": ((b, x, y, z), torch.bool), "flow": ((b, x, y, z, 3), torch.float32),
             "future_semantics": ((b, num_future, x, y, z), torch.int64),

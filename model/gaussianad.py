@@ -148,7 +148,7 @@ class GaussianAD(nn.Module):
                              batch.ego_history_mask)
         flow = self.flow(gs, self.embed(gs))
         future_current = future_representations(gs, flow)
-        future_planned = to_planned_frames(future_current, plan.waypoints)
+        future_planned = to_planned_frames(future_current, plan.waypoints, batch.ego_from_lidar)
         future_occ = None
         if not self.training:
             with torch.no_grad():

@@ -17,7 +17,8 @@ motion / motion_cls    winner-takes-all L1 / mode CE                           `
                                                                                box with a future
 planning               waypoint L1 (+ yaw)                                     ``planning`` and a valid step
 future_occupancy       CE of the splatted future Gaussians (planned frames)    ``future_occupancy`` and a
-future_lovasz          Lovász of the same                                      valid step (``future_valid``)
+future_lovasz          Lovász of the same                                      valid step (``future_valid``
+                                                                               and ``ego_future_mask``)
 future_representation  CE to the field of Gaussians from future observations  a :class:`FutureReference`
 flow                   optional flow L1 (weight 0 by default)                  ``flow``
 =====================  ======================================================  ========================
@@ -205,15 +206,17 @@ def compute_losses(output: ModelOutput, batch: Batch, cfg: GaussianADConfig,
     # Future scene against future labels.
     # Our label store holds future occupancy in the current ego frame; the planned Gaussians are
     # brought back through the true future pose so the plan still shapes the loss.
+    # A step counts only where both the future labels and the ego's true pose exist: a masked
+    # waypoint is padding, and comparing through it would train the plan on zeros.
     future_sets = (output.future_planned if lc.future_labels_in_future_frame
-                   else planned_in_true_current(output.future_planned, batch.ego_future.to(output.waypoints.dtype)))
+                   else planned_in_true_current(output.future_planned, batch.ego_future, batch.ego_from_lidar))
     if (lc.future_occ_weight or lc.future_lovasz_weight) and bool(sup.future_occupancy.any()):
         steps = min(len(future_sets), batch.future_semantics.shape[1])
         per_sample: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(b)]
         for k in range(steps):
             if k + 1 not in lc.future_loss_steps:
                 continue
-            want = sup.future_occupancy & batch.future_valid[:, k]
+            want = sup.future_occupancy & batch.future_valid[:, k] & batch.ego_future_mask[:, k]
             if not bool(want.any()):
                 continue
             sel = torch.nonzero(want, as_tuple=False)[:, 0]

@@ -56,7 +56,8 @@ _SHARED_MIN_BYTES = 1 << 20
 _PRESHRINK = 1.5  # decoded images wider than this times what the model needs are area-shrunk first
 
 _PACKED_TENSORS = (
-    "images", "image_warp", "img_from_ego", "intrinsics", "ego_from_cam", "prev_ego_from_ego", "is_first", "occ_semantics",
+    "images", "image_warp", "img_from_ego", "intrinsics", "ego_from_cam", "ego_from_lidar", "prev_ego_from_ego", "is_first",
+    "occ_semantics",
     "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego", "gt_boxes", "gt_velocity",
     "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask", "map_polylines", "map_labels", "map_mask",
     "ego_future", "ego_future_mask", "ego_history", "ego_history_mask", "command")
@@ -81,6 +82,7 @@ class PackedBatch:
     img_from_ego: torch.Tensor
     intrinsics: torch.Tensor
     ego_from_cam: torch.Tensor
+    ego_from_lidar: torch.Tensor
     prev_ego_from_ego: torch.Tensor
     is_first: torch.Tensor
     occ_semantics: torch.Tensor
@@ -198,6 +200,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
         "image_warp": np.tile(np.eye(3, dtype=np.float32), (b, c, 1, 1)),
         "img_from_ego": np.zeros((b, c, 4, 4), np.float32), "intrinsics": np.zeros((b, c, 3, 3), np.float32),
         "ego_from_cam": np.zeros((b, c, 4, 4), np.float32), "prev_ego_from_ego": np.zeros((b, 4, 4), np.float32),
+        "ego_from_lidar": np.zeros((b, 4, 4), np.float32),
         "is_first": np.ones(b, bool),
         "occ_semantics": _alloc((b, *shape), np.uint8), "mask_camera": _alloc((b, *shape), bool),
         "flow": _alloc((b, *shape, 3), np.float16),
@@ -224,6 +227,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
         calib = s.calib
         a["ego_from_cam"][i] = calib.ego_from_cam
         a["prev_ego_from_ego"][i] = calib.prev_ego_from_ego
+        a["ego_from_lidar"][i] = calib.ego_from_lidar
         a["is_first"][i] = bool(s.meta.is_first) if sequential else True
         occ = s.occupancy
         a["occ_semantics"][i] = occ.semantics if occ is not None else 0

@@ -3,15 +3,30 @@
 Convention (as :mod:`datatools.geometry`): unit quaternions ``(w, x, y, z)``, w first; a quaternion
 ``q`` rotates local vectors into the parent frame, ``v_parent = R(q) @ v_local``; yaw is the rotation
 about +z, counter-clockwise from +x, radians.
+
+Geometry (projections, rigid transforms, covariances, waypoints) runs in float32 even under the
+trainer's bf16 / fp16 autocast: ``with full_precision(x): ...`` switches autocast off on ``x``'s
+device, and the code inside casts its inputs with ``.float()``. In half precision a pixel coordinate
+near 1600 is off by up to 4 px and a mean 50 m out by 0.2 m.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 from torch import Tensor
 
-__all__ = ["normalize_quaternion", "quaternion_to_matrix", "quaternion_multiply", "yaw_to_quaternion",
+__all__ = ["full_precision", "normalize_quaternion", "quaternion_to_matrix", "quaternion_multiply", "yaw_to_quaternion",
            "matrix_to_quaternion", "rigid_from_xy_yaw", "invert_rigid"]
+
+
+@contextlib.contextmanager
+def full_precision(like: Tensor) -> Iterator[None]:
+    """Autocast off on ``like``'s device for the block (cast the block's inputs with ``.float()``)."""
+    with torch.autocast(device_type=like.device.type, enabled=False):
+        yield
 
 
 def normalize_quaternion(q: Tensor, eps: float = 1e-8) -> Tensor:

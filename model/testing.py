@@ -6,7 +6,7 @@ pedestrians with constant velocities. Everything is derived from that one world 
 agree: occupancy (below-ground voxels are 0 ignore, free space 17), a camera mask (the 80 m square
 around the ego), box flow, future occupancy resampled into the current ego frame (as the label store writes it) with its pose, boxes and agent
 futures, some of the lane dividers and road boundaries and a pedestrian crossing (closed polygon), ego future
-and history, the driving command, six cameras in the nuScenes layout. Images are fixed noise (the
+and history (LiDAR-origin waypoints, as the label store writes them), the driving command, six cameras in the nuScenes layout. Images are fixed noise (the
 model can only learn the scene through its parameters, which is what overfitting needs).
 """
 
@@ -26,6 +26,8 @@ from model.config import GaussianADConfig
 __all__ = ["make_synthetic_batch", "synthetic_cameras"]
 
 _CAM_YAWS_DEG = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)   # CAMERA_CHANNELS order
+_EGO_FROM_LIDAR = np.array([[1.0, 0.0, 0.0, 0.94], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.84], [0.0, 0.0, 0.0, 1.0]])
+"""LiDAR 0.94 m ahead of and 1.84 m above the ego origin (nuScenes' LIDAR_TOP, rounded)."""
 _BUILDINGS = ((np.array([10.0, 17.0, 0.0]), np.array([20.0, 6.0, 6.0])),
               (np.array([-15.0, -18.0, 0.0]), np.array([16.0, 8.0, 6.0])))
 
@@ -144,10 +146,11 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
             # Future labels in the current ego frame, as the label store writes them.
             fut_occ.append(_label_points(centres, c_k, s_arr, y_arr, cls_arr))
             fut_pose.append(pose)
-            ego_future.append([x, y, yaw_e])
+            lidar = pose @ _EGO_FROM_LIDAR[:, 3]                        # waypoints track the LiDAR origin
+            ego_future.append([lidar[0], lidar[1], yaw_e])
         lateral = ego_future[-1][1]
         command = 1 if lateral > 2.0 else (0 if lateral < -2.0 else 2)
-        history = [[-v_ego * 0.5 * k, 0.0, 0.0] for k in range(1, 5)]
+        history = [[_EGO_FROM_LIDAR[0, 3] - v_ego * 0.5 * k, _EGO_FROM_LIDAR[1, 3], 0.0] for k in range(1, 5)]
         boxes = np.zeros((nmax, 7))
         boxes[:n_obj] = np.concatenate([c_arr, s_arr, y_arr[:, None]], axis=1)
         vel = np.zeros((nmax, 2))
@@ -208,6 +211,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
 
     return Batch(
         images=f32("images"), img_from_ego=tile(img_from_ego), intrinsics=tile(ks), ego_from_cam=tile(ego_from_cam),
+        ego_from_lidar=tile(_EGO_FROM_LIDAR),
         prev_ego_from_ego=f32("prev"), is_first=torch.ones(b, dtype=torch.bool),
         occ_semantics=i64("occ"), mask_camera=bl("mask"), flow=f32("flow"),
         future_semantics=i64("fut"), future_valid=torch.ones(b, steps, dtype=torch.bool),

@@ -66,7 +66,7 @@ def test_synthetic_labels_agree_with_boxes_and_poses(cfg, batch):
         expect = np.where(labels[inside[hit]] == 0, 4, 7)
         assert hit.sum() > 0 and np.array_equal(occ.reshape(-1)[hit], expect)
         # future step 2: boxes moved by their velocity, labelled in the current ego frame (as the
-        # label store resamples future occupancy); the pose ego_t <- ego_t+k matches the waypoint.
+        # label store resamples future occupancy); the pose ego_t <- ego_t+k carries the LiDAR to the waypoint.
         k = 2
         pose = batch.future_ego_from_ego[b, k - 1].double().numpy()
         moved = boxes.copy()
@@ -75,7 +75,8 @@ def test_synthetic_labels_agree_with_boxes_and_poses(cfg, batch):
         hit = inside >= 0
         fut = batch.future_semantics[b, k - 1].numpy().reshape(-1)
         assert hit.sum() > 0 and np.array_equal(fut[hit], np.where(labels[inside[hit]] == 0, 4, 7))
-        np.testing.assert_allclose(batch.ego_future[b, k - 1, :2].numpy(), pose[:2, 3], atol=1e-5)
+        lidar = pose @ batch.ego_from_lidar[b].double().numpy()       # waypoints track the LiDAR origin
+        np.testing.assert_allclose(batch.ego_future[b, k - 1, :2].numpy(), lidar[:2, 3], atol=1e-5)
         lateral = float(batch.ego_future[b, -1, 1])
         expect = 1 if lateral > 2 else (0 if lateral < -2 else 2)
         assert int(batch.command[b]) == expect
