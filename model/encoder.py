@@ -20,11 +20,11 @@ from torch import Tensor, nn
 from datatools.grid import GridSpec
 from model.config import EncoderConfig
 from model.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet
-from model.quaternion import normalize_quaternion
+from model.quaternion import full_precision, normalize_quaternion
 from model.sparse_voxels import gather_sites, scatter_mean, voxelize_sites
 from model.spconv_compat import spconv
 
-__all__ = ["SparseSelfEncoding", "DeformableCrossAttention", "GaussianRefinement", "EncoderBlock", "FFN"]
+__all__ = ["SparseSelfEncoding", "project_points", "DeformableCrossAttention", "GaussianRefinement", "EncoderBlock", "FFN"]
 
 
 class FFN(nn.Module):
@@ -70,6 +70,24 @@ class SparseSelfEncoding(nn.Module):
         return gather_sites(st.features, sites).reshape(b, n, d)
 
 
+def project_points(points: Tensor, img_from_ego: Tensor) -> tuple[Tensor, Tensor]:
+    """Ego-frame points into every camera, in float32 whatever the autocast state.
+
+    Args:
+        points: ``(B, M, 3)`` metres, ego frame.
+        img_from_ego: ``(B, C, 4, 4)`` pixel-from-ego projections.
+    Returns:
+        ``uv`` ``(B, C, M, 2)`` pixels (column, row; meaningful where ``depth > 0``) and ``depth``
+        ``(B, C, M)`` metres along the optical axis, both float32.
+    """
+    with full_precision(points):
+        pts = points.float()
+        homog = torch.cat([pts, torch.ones_like(pts[..., :1])], dim=-1)
+        cam = torch.einsum("bcij,bpj->bcpi", img_from_ego.float(), homog)              # (B, C, M, 4)
+        depth = cam[..., 2]
+        return cam[..., :2] / depth.clamp_min(1e-5)[..., None], depth
+
+
 class DeformableCrossAttention(nn.Module):
     """Deformable image cross-attention from Gaussians to multi-camera, multi-level image features.
 
@@ -106,14 +124,17 @@ class DeformableCrossAttention(nn.Module):
         nn.init.zeros_(self.weight_proj.bias)
 
     def key_points(self, q: Tensor, gs: GaussianSet) -> Tensor:
-        """``(B, N, P, 3)`` key points (m, ego frame) of each Gaussian."""
+        """``(B, N, P, 3)`` float32 key points (m, ego frame) of each Gaussian."""
         b, n, _ = q.shape
-        local = self.fixed_offsets.to(q.dtype)[None, None].expand(b, n, 7, 3)
+        learned = None
         if self.offset_proj is not None:
-            learned = torch.tanh(self.offset_proj(q)).reshape(b, n, self.num_learnable, 3) * self.learn_range
-            local = torch.cat([local, learned], dim=2)
-        local = local * gs.scales[:, :, None, :]
-        return gs.means[:, :, None, :] + torch.einsum("bnij,bnpj->bnpi", gs.rotation_matrices(), local)
+            learned = torch.tanh(self.offset_proj(q).float()).reshape(b, n, self.num_learnable, 3) * self.learn_range
+        with full_precision(q):
+            local = self.fixed_offsets.float()[None, None].expand(b, n, 7, 3)
+            if learned is not None:
+                local = torch.cat([local, learned], dim=2)
+            local = local * gs.scales.float()[:, :, None, :]
+            return gs.means.float()[:, :, None, :] + torch.einsum("bnij,bnpj->bnpi", gs.rotation_matrices(), local)
 
     def forward(self, features: Tensor, embed: Tensor, gs: GaussianSet, mlvl_feats: list[Tensor],
                 img_from_ego: Tensor, image_hw: tuple[int, int]) -> Tensor:
@@ -131,10 +152,7 @@ class DeformableCrossAttention(nn.Module):
         h_img, w_img = image_hw
         q = features + embed
         pts = self.key_points(q, gs)                                                   # (B, N, P, 3)
-        homog = torch.cat([pts, torch.ones_like(pts[..., :1])], dim=-1).reshape(b, n * p, 4)
-        cam = torch.einsum("bcij,bpj->bcpi", img_from_ego.to(pts.dtype), homog)         # (B, C, NP, 4)
-        depth = cam[..., 2]
-        uv = cam[..., :2] / depth.clamp_min(1e-5)[..., None]
+        uv, depth = project_points(pts.reshape(b, n * p, 3), img_from_ego)              # (B, C, NP, 2), (B, C, NP)
         valid = (depth > 0.1) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w_img - 0.5) & \
                 (uv[..., 1] >= -0.5) & (uv[..., 1] < h_img - 0.5)                         # (B, C, NP)
         logits = self.weight_proj(q).reshape(b, n, g, cams, levels, p)
@@ -189,7 +207,7 @@ class GaussianRefinement(nn.Module):
         nn.init.zeros_(self.mlp[-1].bias)
 
     def forward(self, gs: GaussianSet, q: Tensor, features: Tensor) -> GaussianSet:
-        out = self.mlp(q)
+        out = self.mlp(q).float()               # the property updates are geometry: float32 under autocast
         lo = gs.means.new_tensor(self.grid.range_min)
         hi = gs.means.new_tensor(self.grid.range_max)
         margin = 1e-3

@@ -54,7 +54,8 @@ class FlowHead(nn.Module):
 
     def forward(self, gs: GaussianSet, embed: Tensor) -> FlowOutput:
         b, n, _ = gs.features.shape
-        steps = self.max_step * torch.tanh(self.mlp(gs.features + embed)).reshape(b, n, self.future_steps, 3)
+        # Displacements are geometry: float32 under autocast.
+        steps = self.max_step * torch.tanh(self.mlp(gs.features + embed).float()).reshape(b, n, self.future_steps, 3)
         return FlowOutput(steps.cumsum(dim=2), dynamic_mask(gs))
 
 

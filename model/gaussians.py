@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from model.quaternion import (
+    full_precision,
     matrix_to_quaternion,
     normalize_quaternion,
     quaternion_multiply,
@@ -62,18 +63,21 @@ class GaussianSet:
         return int(self.means.shape[1])
 
     def rotation_matrices(self) -> Tensor:
-        """``(B, N, 3, 3)``: local -> frame rotations."""
-        return quaternion_to_matrix(normalize_quaternion(self.rotations))
+        """``(B, N, 3, 3)`` float32 (or wider): local -> frame rotations."""
+        with full_precision(self.rotations):
+            return quaternion_to_matrix(normalize_quaternion(_at_least_fp32(self.rotations)))
 
     def covariances(self) -> Tensor:
-        """``(B, N, 3, 3)`` Σ = R S Sᵀ Rᵀ, m²."""
-        r = self.rotation_matrices()
-        return (r * self.scales.pow(2)[..., None, :]) @ r.transpose(-1, -2)
+        """``(B, N, 3, 3)`` Σ = R S Sᵀ Rᵀ, m², float32 even under autocast."""
+        with full_precision(self.scales):
+            r = self.rotation_matrices()
+            return (r * _at_least_fp32(self.scales).pow(2)[..., None, :]) @ r.transpose(-1, -2)
 
     def precisions(self) -> Tensor:
-        """``(B, N, 3, 3)`` Σ⁻¹ = R S⁻² Rᵀ, m⁻²."""
-        r = self.rotation_matrices()
-        return (r * self.scales.pow(-2)[..., None, :]) @ r.transpose(-1, -2)
+        """``(B, N, 3, 3)`` Σ⁻¹ = R S⁻² Rᵀ, m⁻², float32 even under autocast."""
+        with full_precision(self.scales):
+            r = self.rotation_matrices()
+            return (r * _at_least_fp32(self.scales).pow(-2)[..., None, :]) @ r.transpose(-1, -2)
 
     def semantic_probs(self) -> Tensor:
         """``(B, N, 16)`` softmax of the semantic logits."""
@@ -87,11 +91,14 @@ class GaussianSet:
         Returns:
             Means and rotations moved; scales, opacities, semantics, features unchanged.
         """
-        t = target_from_source.to(self.means.dtype)
-        r = t[:, :3, :3]
-        means = self.means @ r.transpose(-1, -2) + t[:, None, :3, 3]
-        q_t = _matrix_to_quaternion_batch(r)
-        rotations = quaternion_multiply(q_t[:, None, :].expand_as(self.rotations), self.rotations)
+        with full_precision(self.means):
+            dtype = torch.promote_types(self.means.dtype, torch.float32)
+            t = target_from_source.to(dtype)
+            r = t[:, :3, :3]
+            means = self.means.to(dtype) @ r.transpose(-1, -2) + t[:, None, :3, 3]
+            q_t = _matrix_to_quaternion_batch(r)
+            own = self.rotations.to(dtype)
+            rotations = quaternion_multiply(q_t[:, None, :].expand_as(own), own)
         return replace(self, means=means, rotations=rotations)
 
     def select(self, index: Tensor) -> GaussianSet:
@@ -107,6 +114,10 @@ class GaussianSet:
     def detach(self) -> GaussianSet:
         return GaussianSet(self.means.detach(), self.scales.detach(), self.rotations.detach(),
                            self.opacities.detach(), self.semantics.detach(), self.features.detach())
+
+
+def _at_least_fp32(x: Tensor) -> Tensor:
+    return x.to(torch.promote_types(x.dtype, torch.float32))
 
 
 def _matrix_to_quaternion_batch(r: Tensor) -> Tensor:

@@ -73,7 +73,7 @@ class PlanningHead(nn.Module):
         zero_pos = torch.zeros_like(q)
         for layer in self.layers:
             q = layer(q, zero_pos, memory, pos)
-        raw = self.out(q[:, 0]).reshape(b, self.future_steps, 4)
+        raw = self.out(q[:, 0]).float().reshape(b, self.future_steps, 4)     # waypoints: float32 under autocast
         xy = raw[..., :2].cumsum(dim=1)
         yaw = torch.atan2(raw[..., 2], raw[..., 3] + 1.0)   # +1: a fresh head points straight ahead
         return PlanOutput(torch.cat([xy, yaw[..., None]], dim=-1), q[:, 0])

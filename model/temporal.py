@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from datatools.grid import GridSpec
-from model.quaternion import invert_rigid
+from model.quaternion import full_precision, invert_rigid
 from model.sparse_voxels import gather_sites, scatter_mean, voxelize_sites
 from model.spconv_compat import spconv
 
@@ -67,12 +67,13 @@ def advance_history(state: TemporalState | None, prev_ego_from_ego: Tensor, is_f
     if state.frames[0].means.shape[0] != batch_size:
         raise ValueError(f"temporal state holds {state.frames[0].means.shape[0]} samples, batch has {batch_size}; "
                          "pass prev_state=None when the batch composition changes")
-    cur_from_prev = invert_rigid(prev_ego_from_ego.to(state.frames[0].means.dtype))
-    r, t = cur_from_prev[:, :3, :3], cur_from_prev[:, :3, 3]
     out = []
-    for f in state.frames:
-        means = f.means @ r.transpose(-1, -2) + t[:, None, :]
-        out.append(TemporalFrame(means, f.features, f.valid & ~is_first.to(torch.bool)))
+    with full_precision(prev_ego_from_ego):
+        cur_from_prev = invert_rigid(prev_ego_from_ego.float())
+        r, t = cur_from_prev[:, :3, :3], cur_from_prev[:, :3, 3]
+        for f in state.frames:
+            means = f.means.float() @ r.transpose(-1, -2) + t[:, None, :]
+            out.append(TemporalFrame(means, f.features, f.valid & ~is_first.to(torch.bool)))
     return tuple(out)
 
 
