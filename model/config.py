@@ -144,6 +144,11 @@ class HeadsConfig:
         planning_layers: decoder layers of the ego query.
         use_ego_history: feed the ego's past waypoints to the planner (off in the paper's setting).
         flow_max_step: bound (m) on one step of a Gaussian's predicted displacement.
+        flow_from_plan: condition each step of the Gaussian flow on the ego token and the planner's
+            first-pass waypoint of that step (the paper's Eq. 6, ``r^{T+k} = f_r(r^T, w^{T+k})``);
+            False predicts the flow from the Gaussians alone.
+        plan_from_future: the planner reads the flowed Gaussians ``r^{T+1..T+F}`` and refines its
+            waypoints from them (the paper's Eq. 8 / Fig. 2); False keeps the first-pass plan.
     """
 
     neck_voxel_size: float = 0.5
@@ -159,6 +164,8 @@ class HeadsConfig:
     planning_layers: int = 3
     use_ego_history: bool = False
     flow_max_step: float = 10.0
+    flow_from_plan: bool = True
+    plan_from_future: bool = True
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,10 @@ Pipeline of :meth:`GaussianAD.forward` (paper Sec. 3.2 / 3.3)::
     images ─ResNet─FPN─▶ multi-level features
     learnable uniform Gaussians ─[EncoderBlock × num_blocks, TemporalFusion after one]─▶ r^T
     r^T ─splat─▶ occupancy                      r^T ─SparseNeck─▶ BEV tokens ─▶ agents, map
-    agents × map ─▶ motion                      (r^T, motion, map, command) ─▶ plan w^{T+1..T+F}
-    r^T ─flow─▶ r^{T+1..T+F} (current frame) ─affine(w)─▶ planned future frames (future-scene loss)
+    agents × map ─▶ motion                      (r^T, motion, map, command) ─▶ ego token, plan w⁰
+    (r^T, ego token, w⁰) ─flow─▶ r^{T+1..T+F} (current frame)                   (Eq. 6)
+    (ego token, r^{T+1..T+F}) ─▶ refined plan w^{T+1..T+F}                      (Eq. 8, Fig. 2)
+    r^{T+1..T+F} ─affine(w)─▶ planned future frames (future-scene loss)
 
 ``build_model(cfg)`` builds it (and loads backbone weights when ``cfg.model.backbone.pretrained`` names
 a file); ``compute_losses(output, batch, cfg)`` gives the objective (re-exported from
@@ -84,7 +86,7 @@ class GaussianAD(nn.Module):
                                 h.num_heads, drop)
         self.motion = MotionHead(d, m.grid, h.num_modes, h.future_steps, h.num_heads, drop)
         self.planning = PlanningHead(d, m.grid, h.future_steps, h.planning_layers, h.num_heads, drop,
-                                     h.use_ego_history)
+                                     h.use_ego_history, h.flow_max_step)
         self.flow = FlowHead(d, h.future_steps, h.flow_max_step)
 
     def initial_gaussians(self, batch_size: int) -> GaussianSet:
@@ -146,8 +148,12 @@ class GaussianAD(nn.Module):
         motion = self.motion(det, map_out)
         plan = self.planning(gs, motion.tokens, map_out.features, batch.command, batch.ego_history,
                              batch.ego_history_mask)
-        flow = self.flow(gs, self.embed(gs))
+        h = m.heads
+        flow = self.flow(gs, self.embed(gs), *((plan.feature, plan.waypoints) if h.flow_from_plan else ()))
         future_current = future_representations(gs, flow)
+        if h.plan_from_future:
+            moved = flow.dynamic.to(flow.displacements.dtype)[..., None, None] * flow.displacements
+            plan = self.planning.read_future(plan, gs, moved)
         future_planned = to_planned_frames(future_current, plan.waypoints, batch.ego_from_lidar)
         future_occ = None
         if not self.training:

@@ -1,11 +1,22 @@
 """Planning head: an ego query, conditioned on the driving command, attends to the Gaussians, the
-motion tokens and the map tokens and outputs ``F`` waypoints ``[x, y, yaw]`` in the current ego frame.
+motion tokens and the map tokens and outputs ``F`` waypoints ``[x, y, yaw]`` in the current ego frame;
+optionally it then reads the flowed (future) Gaussians and refines them (paper Eq. 8 / Fig. 2).
+
+Two passes (the flow between them is conditioned on the first, paper Eq. 6)::
+
+    q  = ego query + command (+ ego history)  ─decoder over [Gaussians, motion, map]─▶ q, w⁰
+    flow = FlowHead(r^T, q, w⁰)                                   (model.flow)
+    q' = decoder(q, [Gaussian features + embedding of each Gaussian's flowed means r^{T+1..T+F}])
+    w  = decode(raw⁰ + Δ(q'))                                     (``HeadsConfig.plan_from_future``)
 
 The query is a learned embedding plus a command embedding (0 right, 1 left, 2 straight) and, when
 ``use_ego_history`` is set, an MLP embedding of the past ego waypoints. Its memory is the concatenation
 of the Gaussian features (with a position embedding of their means), the motion tokens and the map
 tokens, each with a learned type embedding. Positions are cumulative sums of per-step displacements;
-yaw comes from a predicted ``(sin, cos)`` per step.
+yaw comes from a predicted ``(sin, cos)`` per step. The future memory holds one token per Gaussian:
+its feature plus an MLP of its ``F`` displacements (metres / ``flow_max_step``, zero for the static
+Gaussians the flow does not move), at the position embedding of its current mean. The refinement's
+last layer starts near zero, so a fresh model's refined plan equals the first one.
 """
 
 from __future__ import annotations
@@ -30,22 +41,32 @@ class PlanOutput:
     """Planned trajectory.
 
     Attributes:
-        waypoints: ``(B, F, 3)`` ``[x, y, yaw]`` (m, m, rad), current ego frame: the future poses of
-            the ego (LiDAR origin) at 0.5 s steps.
+        waypoints: ``(B, F, 3)`` float32 ``[x, y, yaw]`` (m, m, rad), current ego frame: the future
+            positions of the LiDAR origin and the ego's heading change at 0.5 s steps.
         feature: ``(B, D)`` the ego token.
+        raw: ``(B, F, 4)`` float32 per-step ``(dx, dy, sin, cos - 1)`` the waypoints decode from.
     """
 
     waypoints: Tensor
     feature: Tensor
+    raw: Tensor
+
+
+def _decode(raw: Tensor) -> Tensor:
+    xy = raw[..., :2].cumsum(dim=1)
+    yaw = torch.atan2(raw[..., 2], raw[..., 3] + 1.0)   # +1: a fresh head points straight ahead
+    return torch.cat([xy, yaw[..., None]], dim=-1)
 
 
 class PlanningHead(nn.Module):
-    """(Gaussians, motion tokens, map tokens, command) -> :class:`PlanOutput`."""
+    """(Gaussians, motion tokens, map tokens, command) -> :class:`PlanOutput`; :meth:`read_future`
+    refines it from the flowed Gaussians."""
 
     def __init__(self, dim: int, grid: GridSpec, future_steps: int, num_layers: int, heads: int, dropout: float,
-                 use_ego_history: bool) -> None:
+                 use_ego_history: bool, flow_max_step: float = 10.0) -> None:
         super().__init__()
         self.future_steps = future_steps
+        self.flow_scale = flow_max_step
         self.ego_query = nn.Parameter(torch.zeros(1, 1, dim))
         self.command_embed = nn.Embedding(NUM_COMMANDS, dim)
         self.history = nn.Sequential(nn.Linear(4 * 4, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim)) \
@@ -55,6 +76,12 @@ class PlanningHead(nn.Module):
         self.layers = nn.ModuleList([QueryDecoderLayer(dim, heads, 2, dropout, self_attn=False)
                                      for _ in range(num_layers)])
         self.out = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, future_steps * 4))
+        self.future_motion = nn.Sequential(nn.Linear(future_steps * 3, dim), nn.ReLU(inplace=True),
+                                           nn.Linear(dim, dim))
+        self.future_layer = QueryDecoderLayer(dim, heads, 2, dropout, self_attn=False)
+        self.future_out = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, future_steps * 4))
+        nn.init.zeros_(self.future_out[-1].bias)
+        nn.init.normal_(self.future_out[-1].weight, std=1e-3)
 
     def forward(self, gs: GaussianSet, motion_tokens: Tensor, map_tokens: Tensor, command: Tensor,
                 ego_history: Tensor | None = None, ego_history_mask: Tensor | None = None) -> PlanOutput:
@@ -74,6 +101,24 @@ class PlanningHead(nn.Module):
         for layer in self.layers:
             q = layer(q, zero_pos, memory, pos)
         raw = self.out(q[:, 0]).float().reshape(b, self.future_steps, 4)     # waypoints: float32 under autocast
-        xy = raw[..., :2].cumsum(dim=1)
-        yaw = torch.atan2(raw[..., 2], raw[..., 3] + 1.0)   # +1: a fresh head points straight ahead
-        return PlanOutput(torch.cat([xy, yaw[..., None]], dim=-1), q[:, 0])
+        return PlanOutput(_decode(raw), q[:, 0], raw)
+
+    def read_future(self, plan: PlanOutput, gs: GaussianSet, displacements: Tensor) -> PlanOutput:
+        """Refine ``plan`` from the flowed Gaussians.
+
+        Args:
+            plan: the first pass (:meth:`forward`).
+            gs: the current Gaussians ``r^T``.
+            displacements: ``(B, N, F, 3)`` metres, what the flow moves each Gaussian by to reach
+                ``r^{T+1..T+F}`` (zero for Gaussians it leaves in place), current ego frame.
+        Returns:
+            The refined plan (same feature and frame conventions).
+        """
+        b, n = displacements.shape[:2]
+        moves = self.future_motion((displacements / self.flow_scale).reshape(b, n, -1).to(gs.features.dtype))
+        memory = gs.features + moves
+        pos = self.gauss_pos(gs.means.detach()) + self.type_embed.weight[0]
+        q = plan.feature[:, None]
+        q = self.future_layer(q, torch.zeros_like(q), memory, pos)
+        raw = plan.raw + self.future_out(q[:, 0]).float().reshape(b, self.future_steps, 4)
+        return PlanOutput(_decode(raw), q[:, 0], raw)

@@ -42,7 +42,8 @@ def test_every_parameter_gets_a_finite_gradient(tiny_step):
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     # Hidden layers behind zero-initialised output layers legitimately start with zero gradient.
     assert sum(bool(g.abs().sum() > 0) for g in grads) >= 0.8 * len(grads)
-    for name in ("anchor_means", "anchor_opacities", "planning.ego_query", "flow.mlp.2.weight",
+    for name in ("anchor_means", "anchor_opacities", "planning.ego_query", "flow.out.weight", "flow.plan_cond.weight",
+                 "planning.future_out.2.weight",
                  "temporal.conv.weight", "blocks.0.self_encoding.convs.0.weight", "neck.net.0.weight",
                  "backbone.conv1.weight"):
         assert dict(model.named_parameters())[name].grad.abs().sum() > 0, name
