@@ -68,7 +68,11 @@ def train_command(
     try:
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
         ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
-        summary = train(TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress))
+        try:
+            run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
+        summary = train(run)
     except DataError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -213,8 +213,11 @@ class LossConfig:
     Attributes:
         occ_weight / occ_lovasz_weight: occupancy cross-entropy and Lovász-softmax.
         occ_class_weights: cross-entropy weights of the 17 predicted classes in the order
-            ``1..16, empty``; empty tuple = all 1 (derive them from a label store's class counts with
-            ``model.occupancy_loss.class_weights_from_counts``).
+            ``1..16, empty`` (current and future occupancy); empty tuple: derived from the training
+            shards' label counts when ``occ_class_weights_from_labels`` is set, else all 1.
+        occ_class_weights_from_labels: the trainer fills empty ``occ_class_weights`` with
+            ``model.occupancy_loss.class_weights_from_counts`` of the voxel counts of the shards it
+            trains on, and records them in the run's configuration (:mod:`model.class_weights`).
         use_camera_mask: restrict occupancy losses to ``mask_camera`` where the sample has one.
         det_cls_weight / det_box_weight: detection focal and L1 terms.
         det_velocity_weight: weight of the velocity components inside the box L1.
@@ -240,6 +243,7 @@ class LossConfig:
     occ_weight: float = 1.0
     occ_lovasz_weight: float = 1.0
     occ_class_weights: tuple[float, ...] = ()
+    occ_class_weights_from_labels: bool = True
     use_camera_mask: bool = True
     det_cls_weight: float = 2.0
     det_box_weight: float = 0.25

@@ -51,6 +51,11 @@ from model.checkpoint import (
     save_checkpoint,
     step_checkpoint_path,
 )
+from model.class_weights import (
+    occupancy_label_counts,
+    wants_label_class_weights,
+    with_class_weights_from_counts,
+)
 from model.config import GaussianADConfig, config_from_dict, config_to_dict
 from model.distributed import (
     DistContext,
@@ -66,6 +71,7 @@ from model.loader import DataSource, StreamConfig, build_loader
 from model.schedule import CosineSchedule
 from model.temporal import TemporalFrame, TemporalState
 from model.train_config import TrainConfig, train_config_from_dict
+from model.weights import random_frozen_backbone
 
 __all__ = ["TrainRun", "TrainSummary", "TrainingDiverged", "train", "build_optimizer", "resolve_resume",
            "stream_config", "parameter_checksum", "LOSS_TERMS", "RESUMABLE_CHANGES"]
@@ -106,6 +112,27 @@ class TrainRun:
     data: DataSource
     resume: Optional[Path] = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        """Refuse runs whose configuration would silently not train what it says.
+
+        Raises:
+            ValueError: temporal history that can never arrive (``history_frames > 0`` with the
+                shuffled random stream, where every sample starts a scene), or a frozen randomly
+                initialised backbone (:func:`model.weights.random_frozen_backbone`).
+        """
+        problems = []
+        frames = self.model.model.temporal.history_frames
+        if frames > 0 and not self.train.scene_sequential:
+            problems.append(f"model.temporal.history_frames={frames} needs the previous keyframes, but "
+                            "train.scene_sequential=false streams shuffled samples, so every sample starts a "
+                            "scene and the temporal encoder never sees a history; keep train.scene_sequential="
+                            "true (the default) or set model.temporal.history_frames=0")
+        frozen = random_frozen_backbone(self.model.model.backbone)
+        if frozen is not None:
+            problems.append(frozen)
+        if problems:
+            raise ValueError("cannot train this configuration: " + "; ".join(problems))
 
 
 @dataclass(frozen=True)
@@ -181,6 +208,23 @@ def _state_from(frames: list, device: torch.device) -> Optional[TemporalState]:
         return None
     return TemporalState(tuple(TemporalFrame(f["means"].to(device), f["features"].to(device), f["valid"].to(device))
                                for f in frames))
+
+
+def _class_weighted(run: TrainRun, ck: Optional[Checkpoint], ctx: DistContext) -> GaussianADConfig:
+    """The run's model config with the occupancy class weights it trains with (:mod:`model.class_weights`):
+    a resumed run takes the checkpoint's; otherwise every rank counts its share of the shards and
+    the counts are summed over ranks, so all ranks get the same weights."""
+    cfg = run.model
+    if not wants_label_class_weights(cfg):
+        return cfg
+    saved = config_from_dict(ck.config["model"]) if ck is not None and "model" in ck.config else None
+    if saved is not None and saved.loss.occ_class_weights:
+        return dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss,
+                                                                 occ_class_weights=saved.loss.occ_class_weights))
+    mine = run.data.urls[ctx.rank::ctx.world_size]
+    local = occupancy_label_counts(mine, cfg.loss.use_camera_mask) if mine else (0,) * 17
+    counts = all_reduce_sum(torch.tensor(local, dtype=torch.float64, device=ctx.device)).cpu()
+    return with_class_weights_from_counts(cfg, [int(c) for c in counts.tolist()], run.data.description)
 
 
 def _check_resume(ck: Checkpoint, run: TrainRun) -> None:
@@ -268,6 +312,8 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
     ckpt_dir = out / "checkpoints"
     if ctx.is_main:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
+    ck = load_checkpoint(run.resume, map_location="cpu") if run.resume is not None else None
+    run = dataclasses.replace(run, model=_class_weighted(run, ck, ctx))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     model = build_model(run.model).to(ctx.device)
@@ -278,8 +324,7 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
 
     step, micro_batches, skipped = 0, 0, 0
     temporal: Optional[TemporalState] = None
-    if run.resume is not None:
-        ck = load_checkpoint(run.resume, map_location="cpu")
+    if ck is not None:
         _check_resume(ck, run)
         model.load_state_dict(ck.model)
         optimizer.load_state_dict(ck.optimizer)

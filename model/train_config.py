@@ -43,8 +43,10 @@ class TrainConfig:
         seed: seeds the model initialisation, the data order and the augmentation.
         num_workers: DataLoader worker processes per rank (0 reads in the training process).
         shuffle_buffer: samples in the shuffle buffer of each worker (0 keeps shard order).
-        scene_sequential: stream every scene in time order, one scene stream per batch slot, for
-            the temporal encoder (no sample shuffling; shard order is still resampled).
+        scene_sequential: stream every scene in time order, one scene stream per batch slot, so the
+            temporal encoder gets each sample's previous keyframes (no sample shuffling; shard order is
+            still reshuffled every pass). On by default; off (the shuffled random stream) needs
+            ``model.temporal.history_frames=0``, since no history can arrive there.
         resume_data: ``exact`` replays the data stream up to the resumed step (samples are skipped
             before decoding, so losses after resuming equal those of an uninterrupted run);
             ``reseed`` starts a fresh random stream (no replay cost, for very long runs).
@@ -83,7 +85,7 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 2
     shuffle_buffer: int = 64
-    scene_sequential: bool = False
+    scene_sequential: bool = True
     resume_data: str = "exact"
     augment: bool = True
     aug_scale: tuple[float, float] = (1.0, 1.1)

@@ -16,8 +16,9 @@ import torch
 from torch import nn
 
 from datatools.errors import DataError
+from model.config import BackboneConfig
 
-__all__ = ["WeightsReport", "load_backbone_weights", "remap_backbone_keys"]
+__all__ = ["WeightsReport", "load_backbone_weights", "remap_backbone_keys", "random_frozen_backbone"]
 
 _BACKBONE_PREFIXES = ("img_backbone.", "backbone.")
 
@@ -102,3 +103,27 @@ def load_backbone_weights(backbone: nn.Module, path: str | Path) -> WeightsRepor
         unexpected=tuple(sorted(k for k in state if k not in own)),
         shape_mismatch=tuple(mismatch),
     )
+
+
+def random_frozen_backbone(cfg: BackboneConfig) -> str | None:
+    """Why training with ``cfg`` would hold randomly initialised backbone weights fixed, or None.
+
+    Freezing stages (``frozen_stages >= 0``) and freezing BatchNorm statistics (``norm_eval``) assume
+    pretrained weights; without ``pretrained`` the frozen stem keeps its random filters and every
+    BatchNorm its initial statistics (mean 0, variance 1) for the whole run.
+    """
+    if cfg.pretrained:
+        return None
+    held = []
+    if cfg.frozen_stages >= 0:
+        stages = f" and stages 1..{cfg.frozen_stages}" if cfg.frozen_stages >= 1 else ""
+        held.append(f"model.backbone.frozen_stages={cfg.frozen_stages} freezes the stem{stages}")
+    if cfg.norm_eval:
+        held.append("model.backbone.norm_eval=true holds every BatchNorm at its initial statistics")
+    if not held:
+        return None
+    return ("model.backbone.pretrained is empty, so the backbone starts from random weights, but "
+            + " and ".join(held) + ", so they would never train. Pass backbone weights from a file with "
+            "model.backbone.pretrained=PATH (torchvision ImageNet or FCOS3D ResNet-101-DCN; nothing is "
+            "downloaded), or train the whole backbone with model.backbone.frozen_stages=-1 "
+            "model.backbone.norm_eval=false")

@@ -15,9 +15,15 @@ REPO = Path(__file__).resolve().parents[1]
 STEPS = 10
 
 
+def _phase_by_scene(index: int) -> tuple[str, ...]:
+    """The mixed flags, shifted by one per scene (four samples each): the ranks stream scenes in
+    step, so this is what puts different label groups on them in one step."""
+    return train_data.mixed_flags(index + index // 4)
+
+
 @pytest.fixture(scope="module")
 def shard_dir(tmp_path_factory) -> Path:
-    return train_data.build_shards(tmp_path_factory.getbasetemp() / "train_shards", flags_of=train_data.mixed_flags)
+    return train_data.build_shards(tmp_path_factory.getbasetemp() / "ddp_shards", flags_of=_phase_by_scene)
 
 
 @pytest.mark.slow

@@ -12,16 +12,24 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import train_data
+from torch.nn.modules.module import register_module_forward_pre_hook
 
 from model.checkpoint import load_checkpoint
+from model.class_weights import occupancy_label_counts
 from model.config import build_config
+from model.evaluate import EvalConfig, evaluate
 from model.gaussianad import build_model, compute_losses
-from model.loader import StreamConfig, build_loader, resolve_data_source
+from model.loader import DataSource, StreamConfig, build_loader, resolve_data_source
+from model.occupancy_loss import class_weights_from_counts
+from model.temporal import TemporalFusion
 from model.train import LOSS_TERMS, TrainingDiverged, TrainRun, build_optimizer, stream_config, train
-from model.train_config import build_train_config
+from model.train_config import TrainConfig, build_train_config
+from model.weights import random_frozen_backbone
+from shards.reader import open_shards
 
 STEPS = 8
 
@@ -31,12 +39,13 @@ def shard_dir(tmp_path_factory) -> Path:
     return train_data.build_shards(tmp_path_factory.getbasetemp() / "train_shards", flags_of=train_data.mixed_flags)
 
 
-def _run(shard_dir: Path, out: Path, resume=None, **train_over) -> TrainRun:
+def _run(shard_dir: Path, out: Path, resume=None, model_over: dict | None = None, **train_over) -> TrainRun:
     over = {"steps": STEPS, "batch_size": 2, "lr": 3e-3, "warmup_steps": 0, "log_every": 1, "checkpoint_every": 4,
             "num_workers": 1, "shuffle_buffer": 8, "augment": False, "seed": 1, "deterministic": True,
-            "image_every": 4}
+            "image_every": 2}
     over.update(train_over)
-    return TrainRun(out=out, model=build_config("tiny", train_data.MICRO_OVERRIDES), train=build_train_config(over),
+    model = build_config("tiny", {**train_data.MICRO_OVERRIDES, **(model_over or {})})
+    return TrainRun(out=out, model=model, train=build_train_config(over),
                     data=resolve_data_source(manifest=str(shard_dir / "manifest.json")), resume=resume, progress=False)
 
 
@@ -85,7 +94,11 @@ def test_tensorboard_gets_prediction_versus_truth_pictures(first_run):
     events = EventAccumulator(str(run.out / "tensorboard"), size_guidance={"images": 0})
     events.Reload()
     images = events.Images("train/prediction_vs_truth")
-    assert [im.step for im in images] == [4, 8]
+    # Every second step, when some sample of the batch has occupancy or a trajectory to show.
+    stream = itertools.islice(build_loader(stream_config(run, 0, 1, 0, 0)), STEPS)
+    shown = [s for s, b in enumerate(stream, 1) if s % 2 == 0 and bool((b.supervision.occupancy |
+                                                                        b.supervision.planning).any())]
+    assert [im.step for im in images] == shown and shown
     assert images[0].width > 200 and images[0].height > 200
 
 
@@ -163,15 +176,80 @@ def test_backbone_learns_ten_times_slower_and_weight_decay_is_set():
 
 @pytest.mark.slow
 def test_accumulation_and_scene_sequential_temporal_state(shard_dir, tmp_path):
-    run = _run(shard_dir, tmp_path / "acc", steps=2, accumulate=2, checkpoint_every=2)
+    run = _run(shard_dir, tmp_path / "acc", steps=2, accumulate=2, checkpoint_every=2, num_workers=2)
     summary = train(run)
     ck = load_checkpoint(summary.checkpoint)
-    assert ck.micro_batches == 4 and ck.temporal == []  # random mode keeps no temporal state
+    assert ck.micro_batches == 4
+    assert len(ck.temporal) == 1  # scene-sequential by default; tiny keeps one frame of history
+    assert ck.temporal[0]["means"].shape[0] == run.train.batch_size
     records = _records(run.out)
     # Two micro-batches of two samples per step: up to four samples per term.
     assert max(r["samples/detection_cls"] for r in records) <= 4
     assert sum(r["samples/detection_cls"] + r["samples/occupancy"] for r in records) > 4
-    seq = _run(shard_dir, tmp_path / "seq", steps=2, scene_sequential=True, checkpoint_every=2, num_workers=2)
-    ck = load_checkpoint(train(seq).checkpoint)
-    assert len(ck.temporal) == 1  # tiny keeps one frame of history
-    assert ck.temporal[0]["means"].shape[0] == seq.train.batch_size
+    shuffled = _run(shard_dir, tmp_path / "random", steps=2, scene_sequential=False, checkpoint_every=2,
+                    model_over={"model.temporal.history_frames": "0"})
+    assert load_checkpoint(train(shuffled).checkpoint).temporal == []  # random mode keeps no temporal state
+
+
+def test_a_history_that_cannot_arrive_is_refused(shard_dir, tmp_path):
+    assert TrainConfig().scene_sequential
+    with pytest.raises(ValueError, match="history_frames=1 needs the previous keyframes"):
+        _run(shard_dir, tmp_path, scene_sequential=False)
+
+
+@pytest.mark.slow
+def test_history_reaches_the_temporal_block_in_training_and_evaluation(shard_dir, tmp_path):
+    seen: list[int] = []
+
+    def count_history(module, args):
+        if isinstance(module, TemporalFusion):
+            seen.append(sum(int(f.valid.sum()) for f in args[2]))   # past frames present, over the batch
+
+    handle = register_module_forward_pre_hook(count_history)
+    try:
+        summary = train(_run(shard_dir, tmp_path, steps=4, checkpoint_every=4))     # the default stream
+        trained = list(seen)
+        seen.clear()
+        evaluate(EvalConfig(summary.checkpoint, resolve_data_source(manifest=str(shard_dir / "manifest.json")),
+                            device="cpu", max_samples=6, progress=False))
+    finally:
+        handle.remove()
+    assert len(trained) == 4 and trained[0] == 0 and sum(trained[1:]) >= 4
+    order = [s.meta.is_first for s in itertools.islice(open_shards(train_data.shard_paths(shard_dir)), 6)]
+    assert seen == [0 if first else 1 for first in order]    # one frame of history inside each scene
+
+
+def test_a_frozen_randomly_initialised_backbone_is_refused(tmp_path):
+    data = DataSource(urls=("unused.tar",), schema_version=1, grid=None, description="unused")
+    small = {"model.num_gaussians": "64", "model.image_size": "64,96"}
+    with pytest.raises(ValueError, match="pretrained is empty.*frozen_stages=1 freezes the stem and stages 1..1.*"
+                                         "norm_eval=true holds every BatchNorm"):
+        TrainRun(out=tmp_path, model=build_config("paper", small), train=TrainConfig(), data=data)
+    weights = tmp_path / "resnet101.pth"
+    weights.write_bytes(b"")   # only named here; build_model reads it (and reports a bad file)
+    TrainRun(out=tmp_path, model=build_config("paper", {**small, "model.backbone.pretrained": str(weights)}),
+             train=TrainConfig(), data=data)
+    TrainRun(out=tmp_path, model=build_config("paper", {**small, "model.backbone.frozen_stages": "-1",
+                                                        "model.backbone.norm_eval": "false"}),
+             train=TrainConfig(), data=data)
+    assert random_frozen_backbone(build_config("tiny").model.backbone) is None
+
+
+@pytest.mark.slow
+def test_occupancy_class_weights_come_from_the_training_label_counts(shard_dir, first_run):
+    run, summary = first_run
+    counts = np.zeros(18, np.int64)
+    for sample in open_shards(train_data.shard_paths(shard_dir)):
+        if sample.occupancy is not None:
+            sem = sample.occupancy.semantics
+            mask = sample.occupancy.mask_camera
+            ids = sem[mask.astype(bool)] if mask is not None else sem.reshape(-1)
+            counts += np.bincount(ids[(ids >= 1) & (ids <= 17)], minlength=18)[:18]
+    assert counts[4] > 0 and counts[11] > 0 and counts[17] > counts[4]     # cars, road, mostly empty
+    assert occupancy_label_counts(train_data.shard_paths(shard_dir)) == tuple(int(c) for c in counts[1:])
+    expected = class_weights_from_counts([int(c) for c in counts[1:]])
+    recorded = json.loads((run.out / "config.json").read_text())["model"]["loss"]["occ_class_weights"]
+    np.testing.assert_allclose(recorded, expected, atol=1e-6)
+    ck = load_checkpoint(summary.checkpoint)
+    assert ck.config["model"]["loss"]["occ_class_weights"] == recorded     # resume and evaluation use them
+    assert recorded[16] < recorded[3]                                      # frequent empty weighs less than car
