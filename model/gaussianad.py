@@ -149,7 +149,8 @@ class GaussianAD(nn.Module):
         plan = self.planning(gs, motion.tokens, map_out.features, batch.command, batch.ego_history,
                              batch.ego_history_mask)
         h = m.heads
-        flow = self.flow(gs, self.embed(gs), *((plan.feature, plan.waypoints) if h.flow_from_plan else ()))
+        ego, first_plan = (plan.feature, plan.waypoints) if h.flow_from_plan else (None, None)
+        flow = self.flow(gs, self.embed(gs), ego, first_plan)
         future_current = future_representations(gs, flow)
         if h.plan_from_future:
             moved = flow.dynamic.to(flow.displacements.dtype)[..., None, None] * flow.displacements

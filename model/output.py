@@ -60,7 +60,9 @@ class ModelOutput:
         gaussians: the final Gaussians (current ego frame; pruned in eval mode when configured).
         occ_log_probs: ``(B, X, Y, Z, 17)`` log class probabilities on ``grid`` (ids 1..16, empty).
         occupancy: ``(B, X, Y, Z)`` int64 predicted occupancy ids 1..17 on ``grid``.
-        detection, map, motion, plan, flow: raw head outputs.
+        detection, map, motion, plan, flow: raw head outputs (``plan``: after reading the flowed
+            Gaussians when ``heads.plan_from_future`` is on; ``flow``: conditioned on the first-pass
+            plan when ``heads.flow_from_plan`` is on).
         boxes, map_elements: decoded detections (with agent futures) and map elements.
         waypoints: ``(B, F, 3)`` planned ``[x, y, yaw]``, current ego frame.
         future_current: ``F`` predicted future Gaussian sets ``r^{T+k}`` in the current ego frame.
