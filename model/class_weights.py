@@ -8,7 +8,7 @@ supervises: classes 1..16 and empty (17), inside ``mask_camera`` where the sampl
 configuration (``config.json`` and every checkpoint), so resuming and evaluation use the same ones.
 
 Counting reads only each sample's ``occ.npz`` member: the tar headers are walked and every other
-member (the JPEGs) is skipped by seeking, so a pass costs the label decompression alone.
+member (the JPEGs) is skipped by seeking, and only ``semantics`` and ``mask_camera`` are inflated.
 """
 
 from __future__ import annotations
@@ -51,14 +51,17 @@ def occupancy_label_counts(urls: Sequence[str], use_camera_mask: bool = True) ->
                     key = member.name[:-len(_OCC_MEMBER)]
                     data = tar.extractfile(member).read()
                     try:
-                        arrays = npz_arrays(data)
+                        arrays = npz_arrays(data, ("semantics", "mask_camera"))   # not the flow
                         sem = arrays["semantics"]
                     except (ValueError, KeyError) as exc:
                         raise DataError(f"occ.npz cannot be read for the class counts ({exc})", url, key,
                                         kind="corrupt_shard") from None
                     mask = arrays.get("mask_camera")
-                    ids = sem[mask.astype(bool)] if use_camera_mask and mask is not None else sem.reshape(-1)
-                    total += np.bincount(ids[(ids >= 1) & (ids <= 17)], minlength=18)[:18]
+                    # Ids 0..255; voxels outside the mask are counted apart (+256) and dropped.
+                    code = sem.reshape(-1).astype(np.intp)
+                    if use_camera_mask and mask is not None:
+                        code = code + (mask.reshape(-1) == 0) * 256
+                    total += np.bincount(code, minlength=512)[:18]
         except (OSError, tarfile.TarError) as exc:
             raise DataError(f"shard cannot be read for the class counts ({type(exc).__name__}: {exc}); counting "
                             "needs local shard files, else give loss.occ_class_weights or set "

@@ -17,7 +17,7 @@ import struct
 import zipfile
 import zlib
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Collection, Optional, Sequence
 
 import numpy as np
 
@@ -193,18 +193,21 @@ def _parse_header(text: str) -> tuple[np.dtype, tuple[int, ...], bool]:
     return np.lib.format.descr_to_dtype(d["descr"]), shape, bool(d["fortran_order"])
 
 
-def npz_arrays(data: bytes) -> dict[str, np.ndarray]:
+def npz_arrays(data: bytes, names: Optional[Collection[str]] = None) -> dict[str, np.ndarray]:
     """The arrays of ``.npz`` bytes, each inflated in one call.
 
     Unlike ``np.load`` this does not CRC the inflated data (about 0.5 ms per MB): callers check the
     whole member's bytes first (the reader compares them with the CRC-32 in ``meta.json``).
-    The arrays are read-only views of the inflated bytes.
+    The arrays are read-only views of the inflated bytes. ``names``: inflate only these entries
+    (None: all).
 
     Raises:
         ValueError: not a valid ``.npz`` of plain arrays, or an entry that inflates to the wrong size.
     """
     out = {}
     for e in read_npz_entries(data):
+        if names is not None and e.name not in names:
+            continue
         try:
             raw = zlib.decompress(e.data, -15, e.size) if e.method == zipfile.ZIP_DEFLATED else e.data
         except zlib.error as exc:
