@@ -3,7 +3,8 @@
 Two modes, both infinite streams (the trainer runs for a step budget, so every DDP rank takes the
 same number of steps whatever the shard sizes):
 
-**Random** (default), inside every DataLoader worker::
+**Random** (``StreamConfig``'s default; the trainer uses it only with ``train.scene_sequential=false``,
+which needs ``model.temporal.history_frames=0``), inside every DataLoader worker::
 
     shard list --split_by_node--> this rank's shards --split_by_worker--> this worker's shards
       -> resampled with replacement (seeded) -> tar samples -> shuffle buffer (seeded)
@@ -12,7 +13,7 @@ same number of steps whatever the shard sizes):
       -> pack into a PackedBatch (in the worker; uint8 images and grids, see model.packed)
       -> pinned memory (DataLoader pin thread) -> .to(device, non_blocking=True) expands it into a Batch
 
-**Scene-sequential** (``scene_sequential``): each batch slot of each rank is its own stream that
+**Scene-sequential** (``scene_sequential``; the trainer's default): each batch slot of each rank is its own stream that
 reads whole shards in order, so it walks every scene keyframe by keyframe, as the temporal encoder
 needs; shard order is reshuffled (seeded) each pass. Workers own disjoint slots and yield single
 one-sample packed batches in a fixed round-robin, the training process joins them, so slot ``b`` of
