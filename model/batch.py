@@ -28,7 +28,9 @@ Fields (dtype, shape):
 - ``command`` int64 ``(B,)``: 0 right, 1 left, 2 straight.
 - ``supervision``: :class:`Supervision`, one bool ``(B,)`` per flag of
   ``datatools.supervision.SUPERVISION_FLAGS``.
-- ``tokens``, ``scenes``: ``list[str]`` sample tokens and scene names.
+- ``tokens``, ``scenes``: ``list[str]`` sample tokens and scene names; ``prev_tokens``: ``list[str]``
+  each sample's previous keyframe in its scene ('' at a scene start): a temporal state continues
+  only into the sample whose ``prev_tokens`` entry is the token it was made from.
 
 ``Nmax`` and ``Mmax`` are at least 1 even when nobody has boxes or map elements.
 """
@@ -134,6 +136,7 @@ class Batch:
     supervision: Supervision
     tokens: list[str]
     scenes: list[str]
+    prev_tokens: list[str]
 
     @property
     def batch_size(self) -> int:
@@ -148,13 +151,13 @@ class Batch:
         """A copy on ``device`` (tokens and scenes unchanged)."""
         moved: dict[str, Any] = {n: getattr(self, n).to(device, non_blocking=non_blocking) for n in TENSOR_FIELDS}
         return Batch(**moved, supervision=self.supervision.to(device, non_blocking), tokens=list(self.tokens),
-                     scenes=list(self.scenes))
+                     scenes=list(self.scenes), prev_tokens=list(self.prev_tokens))
 
     def pin_memory(self) -> Batch:
         """A copy in pinned host memory (for ``non_blocking`` transfers; DataLoader calls this)."""
         pinned: dict[str, Any] = {n: getattr(self, n).pin_memory() for n in TENSOR_FIELDS}
         return Batch(**pinned, supervision=self.supervision.pin_memory(), tokens=list(self.tokens),
-                     scenes=list(self.scenes))
+                     scenes=list(self.scenes), prev_tokens=list(self.prev_tokens))
 
     def with_supervision(self, supervision: Supervision) -> Batch:
         return dataclasses.replace(self, supervision=supervision)
@@ -201,8 +204,9 @@ class Batch:
             t = getattr(self.supervision, name)
             if tuple(t.shape) != (b,) or t.dtype != torch.bool:
                 self._fail(f"supervision.{name} must be bool ({b},), got {t.dtype} {tuple(t.shape)}")
-        if len(self.tokens) != b or len(self.scenes) != b:
-            self._fail(f"tokens and scenes need {b} entries, got {len(self.tokens)} and {len(self.scenes)}")
+        if len(self.tokens) != b or len(self.scenes) != b or len(self.prev_tokens) != b:
+            self._fail(f"tokens, scenes and prev_tokens need {b} entries, got {len(self.tokens)}, "
+                       f"{len(self.scenes)} and {len(self.prev_tokens)}")
 
     def _fail(self, message: str) -> None:
         raise DataError(f"batch does not follow the training batch contract: {message}",

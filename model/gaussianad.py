@@ -134,9 +134,9 @@ class GaussianAD(nn.Module):
     def forward(self, batch: Batch, prev_state: TemporalState | None = None) -> ModelOutput:
         m = self.cfg.model
         b = batch.batch_size
-        history = advance_history(prev_state, batch.prev_ego_from_ego, batch.is_first, b)
+        history = advance_history(prev_state, batch.prev_ego_from_ego, batch.is_first, b, batch.prev_tokens)
         gs = self.encode(batch.images, batch.img_from_ego, history)
-        state = self._next_state(history, gs)
+        state = self._next_state(history, gs, batch.tokens)
         if not self.training and m.prune_ratio > 0:
             gs = prune_gaussians(gs, m.prune_ratio)
         s = m.splat
@@ -175,13 +175,13 @@ class GaussianAD(nn.Module):
             future_occupancy=future_occ, state=state, grid=m.grid,
         )
 
-    def _next_state(self, history: tuple[TemporalFrame, ...], gs: GaussianSet) -> TemporalState:
+    def _next_state(self, history: tuple[TemporalFrame, ...], gs: GaussianSet, tokens: list[str]) -> TemporalState:
         keep = self.cfg.model.temporal.history_frames
         if keep == 0:
             return TemporalState(())
         now = TemporalFrame(gs.means.detach(), gs.features.detach(),
                             torch.ones(gs.batch_size, dtype=torch.bool, device=gs.means.device))
-        return TemporalState((tuple(history) + (now,))[-keep:])
+        return TemporalState((tuple(history) + (now,))[-keep:], tuple(tokens))
 
 
 def build_model(cfg: GaussianADConfig) -> GaussianAD:

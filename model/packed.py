@@ -108,6 +108,7 @@ class PackedBatch:
     supervision: Supervision
     tokens: list[str]
     scenes: list[str]
+    prev_tokens: list[str]
     out_size: tuple[int, int]
 
     @property
@@ -118,7 +119,7 @@ class PackedBatch:
         """A copy in pinned host memory (the DataLoader's pin thread calls this)."""
         return PackedBatch(**{n: getattr(self, n).pin_memory() for n in _PACKED_TENSORS},
                            supervision=self.supervision.pin_memory(), tokens=list(self.tokens),
-                           scenes=list(self.scenes), out_size=self.out_size)
+                           scenes=list(self.scenes), prev_tokens=list(self.prev_tokens), out_size=self.out_size)
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
         """Move to ``device`` and expand there into the :class:`Batch` the model takes."""
@@ -132,7 +133,7 @@ class PackedBatch:
         moved.update(images=images, occ_semantics=moved["occ_semantics"].long(),
                      future_semantics=moved["future_semantics"].long(), flow=moved["flow"].float() / FLOW_DT)
         return Batch(**moved, supervision=self.supervision.to(device, non_blocking), tokens=list(self.tokens),
-                     scenes=list(self.scenes))
+                     scenes=list(self.scenes), prev_tokens=list(self.prev_tokens))
 
 
 def choose_reduce(in_width: int, out_width: int, max_scale: float) -> int:
@@ -266,6 +267,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
                        supervision=Supervision(**{n: torch.from_numpy(flags[:, j].copy())
                                                   for j, n in enumerate(SUPERVISION_FLAGS)}),
                        tokens=[s.meta.token for s in samples], scenes=[s.meta.scene for s in samples],
+                       prev_tokens=[s.meta.prev if sequential and not s.meta.is_first else "" for s in samples],
                        out_size=(int(image_size[0]), int(image_size[1])))
 
 
@@ -347,7 +349,7 @@ def concat_packed(parts: Sequence[PackedBatch]) -> PackedBatch:
     out = {}
     for f in fields(PackedBatch):
         name = f.name
-        if name in ("supervision", "tokens", "scenes", "out_size"):
+        if name in ("supervision", "tokens", "scenes", "prev_tokens", "out_size"):
             continue
         ts = [getattr(p, name) for p in parts]
         if name == "images":
@@ -360,4 +362,5 @@ def concat_packed(parts: Sequence[PackedBatch]) -> PackedBatch:
         out[name] = torch.cat(ts, dim=0)
     sup = Supervision(**{n: torch.cat([getattr(p.supervision, n) for p in parts]) for n in SUPERVISION_FLAGS})
     return PackedBatch(**out, supervision=sup, tokens=[t for p in parts for t in p.tokens],
+                       prev_tokens=[t for p in parts for t in p.prev_tokens],
                        scenes=[s for p in parts for s in p.scenes], out_size=parts[0].out_size)

@@ -4,7 +4,9 @@ State: after each forward the model returns a :class:`TemporalState` holding, fo
 ``history_frames`` keyframes, the final Gaussian means and features (detached) expressed in the ego
 frame of the keyframe that produced the state. At the next keyframe they are moved into its ego frame
 with ``ego_from_prev = inverse(prev_ego_from_ego)``; samples flagged ``is_first`` (a new scene) drop
-their history. Fusion voxelizes current and history means on a ``(t, x, y, z)`` grid (current frame at
+their history, and so does a sample whose previous keyframe is not the one the state was made from
+(``Batch.prev_tokens`` against the state's ``tokens``: a keyframe skipped while sharding, or
+shards streamed out of order), since ``prev_ego_from_ego`` would then move it by the wrong motion. Fusion voxelizes current and history means on a ``(t, x, y, z)`` grid (current frame at
 the last ``t``) and runs a submanifold 4D convolution; current Gaussians read back their site's
 output. Duplicates in one ``(t, x, y, z)`` voxel merge by mean (:mod:`model.sparse_voxels`). Without
 history the same convolution runs on the current frame alone, so its parameters always get gradients.
@@ -12,6 +14,7 @@ history the same convolution runs on the current frame alone, so its parameters 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -42,23 +45,33 @@ class TemporalFrame:
 
 @dataclass(frozen=True)
 class TemporalState:
-    """Past frames, oldest first, all in the ego frame of the keyframe that returned the state."""
+    """Past frames, oldest first, all in the ego frame of the keyframe that returned the state.
+
+    Attributes:
+        frames: the past frames.
+        tokens: per batch row, the sample token of that keyframe (empty: unknown, e.g. a state
+            restored from a checkpoint; then only ``is_first`` decides).
+    """
 
     frames: tuple[TemporalFrame, ...] = ()
+    tokens: tuple[str, ...] = ()
 
     def to(self, device: torch.device | str) -> TemporalState:
         return TemporalState(tuple(TemporalFrame(f.means.to(device), f.features.to(device), f.valid.to(device))
-                                   for f in self.frames))
+                                   for f in self.frames), self.tokens)
 
 
 def advance_history(state: TemporalState | None, prev_ego_from_ego: Tensor, is_first: Tensor,
-                    batch_size: int) -> tuple[TemporalFrame, ...]:
-    """Move a state's frames into the current ego frame and drop them for samples starting a scene.
+                    batch_size: int, prev_tokens: Sequence[str] = ()) -> tuple[TemporalFrame, ...]:
+    """Move a state's frames into the current ego frame and drop them for samples starting a scene
+    or not continuing the state's keyframe.
 
     Args:
         state: the previous forward's state, or None.
         prev_ego_from_ego: ``(B, 4, 4)`` previous ego <- current ego.
         is_first: ``(B,)`` bool.
+        prev_tokens: ``B`` previous-keyframe tokens (``Batch.prev_tokens``); checked against the
+            state's tokens when both are known.
     Raises:
         ValueError: the state was made for another batch size.
     """
@@ -67,13 +80,17 @@ def advance_history(state: TemporalState | None, prev_ego_from_ego: Tensor, is_f
     if state.frames[0].means.shape[0] != batch_size:
         raise ValueError(f"temporal state holds {state.frames[0].means.shape[0]} samples, batch has {batch_size}; "
                          "pass prev_state=None when the batch composition changes")
+    keep = ~is_first.to(torch.bool)
+    if state.tokens and prev_tokens:
+        follows = [a == b for a, b in zip(state.tokens, prev_tokens)]
+        keep = keep & torch.tensor(follows, dtype=torch.bool, device=keep.device)
     out = []
     with full_precision(prev_ego_from_ego):
         cur_from_prev = invert_rigid(prev_ego_from_ego.float())
         r, t = cur_from_prev[:, :3, :3], cur_from_prev[:, :3, 3]
         for f in state.frames:
             means = f.means.float() @ r.transpose(-1, -2) + t[:, None, :]
-            out.append(TemporalFrame(means, f.features, f.valid & ~is_first.to(torch.bool)))
+            out.append(TemporalFrame(means, f.features, f.valid & keep))
     return tuple(out)
 
 

@@ -223,6 +223,6 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
         ego_history=f32("ego_history"), ego_history_mask=torch.ones(b, 4, dtype=torch.bool),
         command=torch.as_tensor(out["command"], dtype=torch.int64),
         supervision=Supervision.all_true(b),
-        tokens=[f"synthetic{seed:04d}{i:03d}" for i in range(b)],
+        tokens=[f"synthetic{seed:04d}{i:03d}" for i in range(b)], prev_tokens=[""] * b,
         scenes=[f"synthetic-scene-{seed:04d}-{i:03d}" for i in range(b)],
     )

@@ -104,11 +104,12 @@ def test_scene_sequential_slots_walk_their_scenes_in_order(shard_dir):
     for slot in range(cfg.batch_size):
         seq = [order[b.tokens[slot]] for b in batches]
         firsts = [bool(b.is_first[slot]) for b in batches]
-        for (scene_a, idx_a), (scene_b, idx_b), first in zip(seq, seq[1:], firsts[1:]):
+        for (scene_a, idx_a), (scene_b, idx_b), first, a, b in zip(seq, seq[1:], firsts[1:], batches, batches[1:]):
             if scene_a == scene_b:
                 assert idx_b == idx_a + 1 and not first
+                assert b.prev_tokens[slot] == a.tokens[slot]      # what the temporal state checks
             else:
-                assert idx_b == 0 and first
+                assert idx_b == 0 and first and b.prev_tokens[slot] == ""
     assert {order[b.tokens[0]][0] for b in batches}.isdisjoint({order[b.tokens[1]][0] for b in batches})
     resumed = _take(_cfg(shard_dir, scene_sequential=True, num_workers=2, shuffle_buffer=0, skip_batches=4), 2)
     assert [b.tokens for b in resumed] == [b.tokens for b in batches[4:6]]

@@ -103,7 +103,8 @@ def test_temporal_state_and_scene_reset(small):
         first = model(batch)
         fresh = model(batch, prev_state=None)
         reset = model(batch, prev_state=first.state)             # is_first is True for both samples
-        cont = model(dataclasses.replace(batch, is_first=torch.tensor([False, True])), prev_state=first.state)
+        cont = model(dataclasses.replace(batch, is_first=torch.tensor([False, True]),
+                                         prev_tokens=[batch.tokens[0], ""]), prev_state=first.state)
     # Features carry the history (a fresh model's refinement does not yet turn them into geometry).
     torch.testing.assert_close(reset.detection.logits, fresh.detection.logits)
     torch.testing.assert_close(reset.waypoints, fresh.waypoints)
@@ -131,3 +132,19 @@ def test_neck_tokens_sit_on_their_bev_columns():
     # regular sparse convolutions do) and no token lies beyond that dilation.
     assert float(dist.min(dim=0).values.max()) <= 2.0 * 2 ** 0.5
     assert float(dist.min(dim=1).values.max()) <= 8.0
+
+
+def test_history_continues_only_into_the_keyframe_that_follows_it():
+    from model.temporal import TemporalFrame, TemporalState, advance_history
+
+    frame = TemporalFrame(torch.zeros(2, 5, 3), torch.zeros(2, 5, 4), torch.ones(2, dtype=torch.bool))
+    eye, going_on = torch.eye(4).repeat(2, 1, 1), torch.zeros(2, dtype=torch.bool)
+    state = TemporalState((frame,), ("tok-a", "tok-b"))
+    # Row 1's previous keyframe is not the one its state came from (a keyframe skipped while sharding).
+    moved, = advance_history(state, eye, going_on, 2, ["tok-a", "tok-skipped"])
+    assert moved.valid.tolist() == [True, False]
+    moved, = advance_history(state, eye, torch.tensor([True, False]), 2, ["tok-a", "tok-b"])
+    assert moved.valid.tolist() == [False, True]
+    restored = TemporalState((frame,))                     # from a checkpoint: no tokens, is_first decides
+    moved, = advance_history(restored, eye, going_on, 2, ["tok-a", "tok-skipped"])
+    assert moved.valid.tolist() == [True, True]
