@@ -70,6 +70,9 @@ def test_bad_overrides_and_inputs_fail_with_a_message(tmp_path, shard_dir):
     res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--out", str(tmp_path),
                                     "model.num_gausians=3"])
     assert res.exit_code != 0 and "unknown config key" in res.output
+    res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--out", str(tmp_path),
+                                    "train.scene_sequential=false"])
+    assert res.exit_code == 2 and "history_frames=1 needs the previous keyframes" in res.output
     res = runner.invoke(train_app, ["--shards", str(tmp_path / "missing.tar"), "--out", str(tmp_path)])
     assert res.exit_code == 2 and "does not exist" in res.output
     res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--out", str(tmp_path / "x"),
