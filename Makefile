@@ -10,12 +10,18 @@ DEMO_DIR ?= demo_out
 # torch is installed first at a version with a CPU wheel; the project itself only asks torch>=2.1,
 # so users with GPUs keep the CUDA build they have.
 TORCH_SPEC ?= torch==2.13.0
+# spconv and torchvision have CPU and CUDA builds: cli/wheels.py picks them from torch.version.cuda.
+# Overrides: SPCONV=cpu|spconv-cu118|spconv-cu120|spconv-cu121|spconv-cu124|spconv-cu126,
+# TORCHVISION=auto|yes|no (auto: only beside a CUDA torch). After changing one: rm -f .venv/.installed
+SPCONV ?=
+TORCHVISION ?= auto
+WHEELS := SPCONV="$(SPCONV)" TORCHVISION="$(TORCHVISION)" $(PY) -m cli.wheels
 
-.PHONY: setup demo test test-fast bench lint clean
+.PHONY: setup demo test test-fast bench gpu-check lint clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml cli/wheels.py
 	@$(PYTHON) -c "import ctypes.util, sys; sys.exit(0 if ctypes.util.find_library('usb-1.0') else 1)" \
 	  || (echo "installing libusb-1.0-0 (open3d links it)"; \
 	      (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null 2>&1 \
@@ -24,7 +30,13 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip >/dev/null 2>&1 || true
 	$(PIP) install -q "$(TORCH_SPEC)"
-	$(PIP) install -q -e '.[dev,ray]'
+	@extra=$$($(WHEELS) extra) && old=$$($(WHEELS) conflicts) || exit 1; \
+	  if [ -n "$$old" ]; then $(PIP) uninstall -q -y $$old || exit 1; fi; \
+	  echo "$(PIP) install -q -e '.[dev,ray,$$extra]'"; $(PIP) install -q -e ".[dev,ray,$$extra]"
+	@tv=$$($(WHEELS) torchvision) || exit 1; \
+	  if [ -n "$$tv" ]; then echo "$(PIP) install -q --no-deps '$$tv'"; $(PIP) install -q --no-deps "$$tv" \
+	    || echo "torchvision could not be installed: the backbone keeps its plain deformable convolution"; fi
+	$(WHEELS) check
 	$(PY) -c "import open3d, spconv.pytorch, nuscenes, webdataset, torch; print('environment ready: torch', torch.__version__)"
 	touch $(STAMP)
 
@@ -60,6 +72,14 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	@for b in bench/[!_]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+# On a GPU machine: CUDA against CPU on the same inputs, the paper preset at batch 1 and 2, tiny training
+# from shards, DDP over NCCL; JSON lines to stdout and bench_out/gpu-check.jsonl. Without CUDA it says
+# so and runs the CPU parts that fit a small machine.
+GPU_CHECK_ARGS ?=
+gpu-check: $(STAMP)
+	$(WHEELS) check
+	$(PY) bench/gpu.py --out bench_out/gpu-check.jsonl $(GPU_CHECK_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
