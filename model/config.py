@@ -17,10 +17,13 @@ from typing import Any, Callable, Mapping, Union
 
 from datatools.grid import DEFAULT_GRID, GridSpec
 
+DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
+"""Valid ``model.backbone.dcn_impl`` values (see :mod:`model.deform_conv`)."""
+
 __all__ = [
     "BackboneConfig", "FPNConfig", "EncoderConfig", "TemporalConfig", "SplatConfig", "HeadsConfig",
     "ModelConfig", "LossConfig", "GaussianADConfig", "tiny_config", "paper_config", "build_config",
-    "preset_names", "config_to_dict", "config_from_dict", "OverrideValue",
+    "preset_names", "config_to_dict", "config_from_dict", "OverrideValue", "DCN_IMPLS",
 ]
 
 OverrideValue = Union[str, int, float, bool, tuple, list]
@@ -44,6 +47,8 @@ class BackboneConfig:
             mean-subtracted input, as FCOS3D's ResNet-101-DCN weights expect; False for torchvision
             weights.
         pretrained: path of a torchvision- or mmdet-style checkpoint to load ("" loads nothing).
+        dcn_impl: deformable convolution kernels: ``auto`` (torchvision's when it works beside the
+            installed torch, else plain PyTorch), ``torchvision`` or ``torch`` (see model.deform_conv).
     """
 
     depth: int = 101
@@ -55,6 +60,7 @@ class BackboneConfig:
     with_cp: bool = False
     caffe_style: bool = False
     pretrained: str = ""
+    dcn_impl: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -406,6 +412,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
     problems: list[str] = []
     if m.backbone.depth not in (18, 34, 50, 101):
         problems.append(f"model.backbone.depth must be 18, 34, 50 or 101, got {m.backbone.depth}")
+    if m.backbone.dcn_impl not in DCN_IMPLS:
+        problems.append(f"model.backbone.dcn_impl must be one of {', '.join(DCN_IMPLS)}, got {m.backbone.dcn_impl!r}")
     if m.backbone.depth in (18, 34) and any(m.backbone.dcn_stages):
         problems.append("model.backbone.dcn_stages needs a bottleneck ResNet (depth 50 or 101)")
     if not m.backbone.out_indices or any(i not in (0, 1, 2, 3) for i in m.backbone.out_indices):

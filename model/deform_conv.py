@@ -12,17 +12,74 @@ is contracted with the weight. Cost: about ``K = 9`` times the input's memory pe
 tensor is kept for backward) and one extra 3x3 convolution for the offsets; compute is a few times a
 cuDNN convolution on GPU and about 2-4x a plain convolution on CPU. ``with_cp`` in the backbone
 trades that memory for recomputation.
+
+Two implementations of the same operation, chosen per layer by ``impl`` (the backbone's
+``model.backbone.dcn_impl``): ``torchvision`` runs ``torchvision.ops.deform_conv2d`` (maintained CPU
+and CUDA kernels, same offset layout and zero padding, no column tensor kept across layers);
+``torch`` runs :func:`deform_conv2d` below, the plain PyTorch version that needs no extension and is
+the reference the tests hold torchvision to; ``auto`` takes torchvision when it imports and runs
+beside the installed torch (a torchvision built for another torch fails at import or at its first
+call), else the plain version. The backbone logs its choice when built (logger ``model.deform_conv``).
 """
 
 from __future__ import annotations
 
+import functools
+import logging
 import math
+from typing import Callable, Optional
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-__all__ = ["ModulatedDeformConv2d"]
+from model.config import DCN_IMPLS
+
+__all__ = ["ModulatedDeformConv2d", "deform_conv2d", "DCN_IMPLS", "resolve_dcn_impl", "log_dcn_choice",
+           "torchvision_status"]
+
+_log = logging.getLogger(__name__)
+
+
+@functools.lru_cache(maxsize=1)
+def _torchvision_op() -> tuple[Optional[Callable[..., Tensor]], str]:
+    """``(torchvision.ops.deform_conv2d, description)`` when it works with this torch, else ``(None, why)``."""
+    try:
+        import torchvision
+        from torchvision.ops import deform_conv2d as tv_deform_conv2d
+
+        x = torch.zeros(1, 1, 3, 3)
+        tv_deform_conv2d(x, torch.zeros(1, 2, 3, 3), torch.zeros(1, 1, 1, 1), mask=torch.ones(1, 1, 3, 3))
+    except Exception as exc:  # a torchvision built for another torch raises RuntimeError / OSError, not only ImportError
+        return None, f"torchvision unusable beside torch {torch.__version__}: {type(exc).__name__}: {exc}"[:300]
+    return tv_deform_conv2d, f"torchvision {torchvision.__version__}"
+
+
+def torchvision_status() -> str:
+    """Why torchvision's kernel is or is not available (for logs and benchmark reports)."""
+    return _torchvision_op()[1]
+
+
+def resolve_dcn_impl(impl: str) -> str:
+    """``"auto"`` -> ``"torchvision"`` when usable, else ``"torch"``; the others as given.
+
+    Raises:
+        ValueError: ``impl`` is not one of :data:`DCN_IMPLS`.
+        RuntimeError: ``"torchvision"`` was asked for and is not usable (the message says why).
+    """
+    if impl not in DCN_IMPLS:
+        raise ValueError(f"deformable convolution impl must be one of {DCN_IMPLS}, got {impl!r}")
+    op, why = _torchvision_op()
+    if impl == "torchvision" and op is None:
+        raise RuntimeError(f"model.backbone.dcn_impl=torchvision, but {why}; use dcn_impl=auto or torch")
+    return impl if impl != "auto" else ("torchvision" if op is not None else "torch")
+
+
+def log_dcn_choice(impl: str) -> str:
+    """Resolve ``impl`` and log the choice and why (INFO, logger ``model.deform_conv``); returns it."""
+    chosen = resolve_dcn_impl(impl)
+    _log.info("deformable convolution: %s (asked %s; %s)", chosen, impl, torchvision_status())
+    return chosen
 
 
 class ModulatedDeformConv2d(nn.Module):
@@ -32,12 +89,15 @@ class ModulatedDeformConv2d(nn.Module):
         in_channels, out_channels: channel counts.
         kernel_size, stride, padding, dilation: as ``nn.Conv2d`` (square, ints).
         bias: learnable output bias.
+        impl: ``auto``, ``torchvision`` or ``torch`` (see the module docstring); resolved here, so
+            ``self.impl`` is the implementation this layer runs.
     Shapes: ``(B, in, H, W) -> (B, out, H', W')`` with ``H'`` as for ``nn.Conv2d``.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
-                 padding: int = 1, dilation: int = 1, bias: bool = False) -> None:
+                 padding: int = 1, dilation: int = 1, bias: bool = False, impl: str = "auto") -> None:
         super().__init__()
+        self.impl = resolve_dcn_impl(impl)
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.stride, self.padding, self.dilation = kernel_size, stride, padding, dilation
         self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
@@ -52,13 +112,17 @@ class ModulatedDeformConv2d(nn.Module):
         out = self.conv_offset(x)
         o1, o2, mask = torch.chunk(out, 3, dim=1)
         offset = torch.cat([o1, o2], dim=1)
+        if self.impl == "torchvision":
+            op = _torchvision_op()[0]
+            s, p, d = self.stride, self.padding, self.dilation
+            return op(x, offset, self.weight, self.bias, (s, s), (p, p), (d, d), torch.sigmoid(mask))
         return deform_conv2d(x, offset, torch.sigmoid(mask), self.weight, self.bias, self.stride, self.padding,
                              self.dilation)
 
 
 def deform_conv2d(x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, bias: Tensor | None, stride: int,
                   padding: int, dilation: int) -> Tensor:
-    """Functional DCNv2.
+    """Functional DCNv2 in plain PyTorch (the ``torch`` implementation and the reference).
 
     Args:
         x: ``(B, C, H, W)``.

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from model.config import BackboneConfig
-from model.deform_conv import ModulatedDeformConv2d
+from model.deform_conv import ModulatedDeformConv2d, log_dcn_choice
 
 __all__ = ["ResNet", "STAGE_BLOCKS"]
 
@@ -33,7 +33,7 @@ class _BasicBlock(nn.Module):
     expansion = 1
 
     def __init__(self, inplanes: int, planes: int, stride: int, downsample: nn.Module | None,
-                 dcn: bool, caffe_style: bool) -> None:
+                 dcn: bool, caffe_style: bool, dcn_impl: str = "auto") -> None:
         super().__init__()
         if dcn:
             raise ValueError("deformable convolution needs bottleneck blocks (ResNet-50/101)")
@@ -55,13 +55,13 @@ class _Bottleneck(nn.Module):
     expansion = 4
 
     def __init__(self, inplanes: int, planes: int, stride: int, downsample: nn.Module | None,
-                 dcn: bool, caffe_style: bool) -> None:
+                 dcn: bool, caffe_style: bool, dcn_impl: str = "auto") -> None:
         super().__init__()
         s1, s2 = (stride, 1) if caffe_style else (1, stride)
         self.conv1 = nn.Conv2d(inplanes, planes, 1, s1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
         if dcn:
-            self.conv2: nn.Module = ModulatedDeformConv2d(planes, planes, 3, s2, 1, bias=False)
+            self.conv2: nn.Module = ModulatedDeformConv2d(planes, planes, 3, s2, 1, bias=False, impl=dcn_impl)
         else:
             self.conv2 = nn.Conv2d(planes, planes, 3, s2, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
@@ -89,6 +89,8 @@ class ResNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         block = _BasicBlock if cfg.depth in (18, 34) else _Bottleneck
+        if any(cfg.dcn_stages):
+            log_dcn_choice(cfg.dcn_impl)
         width = cfg.width
         self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(width)
@@ -103,9 +105,10 @@ class ResNet(nn.Module):
             if stride != 1 or inplanes != planes * block.expansion:
                 downsample = nn.Sequential(nn.Conv2d(inplanes, planes * block.expansion, 1, stride, bias=False),
                                            nn.BatchNorm2d(planes * block.expansion))
-            layers = [block(inplanes, planes, stride, downsample, cfg.dcn_stages[s], cfg.caffe_style)]
+            dcn = cfg.dcn_stages[s]
+            layers = [block(inplanes, planes, stride, downsample, dcn, cfg.caffe_style, cfg.dcn_impl)]
             inplanes = planes * block.expansion
-            layers += [block(inplanes, planes, 1, None, cfg.dcn_stages[s], cfg.caffe_style) for _ in range(1, blocks)]
+            layers += [block(inplanes, planes, 1, None, dcn, cfg.caffe_style, cfg.dcn_impl) for _ in range(1, blocks)]
             self.add_module(f"layer{s + 1}", nn.Sequential(*layers))
             self.out_channels.append(inplanes)
         self._freeze()

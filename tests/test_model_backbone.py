@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 import torch
 from torch.nn import functional as F
 
 from datatools.errors import DataError
 from model.config import BackboneConfig
-from model.deform_conv import ModulatedDeformConv2d, deform_conv2d
+from model.deform_conv import ModulatedDeformConv2d, deform_conv2d, resolve_dcn_impl
 from model.fpn import FPN
 from model.resnet import ResNet
 from model.weights import load_backbone_weights, remap_backbone_keys
@@ -128,3 +130,42 @@ def test_load_torchvision_style_and_bad_files(tmp_path):
     torch.save({"meta": {"epoch": 1}}, empty)
     with pytest.raises(DataError, match="no state dict"):
         load_backbone_weights(src, empty)
+
+
+def _tv_available() -> bool:
+    return resolve_dcn_impl("auto") == "torchvision"
+
+
+def test_dcn_impl_is_explicit_logged_and_refused_when_unusable(caplog):
+    assert ModulatedDeformConv2d(4, 4, impl="torch").impl == "torch"
+    assert resolve_dcn_impl("auto") in ("torch", "torchvision")
+    with pytest.raises(ValueError, match="must be one of"):
+        ModulatedDeformConv2d(4, 4, impl="cuda")
+    if not _tv_available():
+        assert ModulatedDeformConv2d(4, 4).impl == "torch"
+        with pytest.raises(RuntimeError, match="torchvision unusable"):
+            ModulatedDeformConv2d(4, 4, impl="torchvision")
+    with caplog.at_level(logging.INFO, logger="model.deform_conv"):
+        net = ResNet(_cfg(50, width=16, dcn_stages=(False, False, True, True), dcn_impl="torch"))
+    assert net.layer3[0].conv2.impl == "torch" and net.layer4[2].conv2.impl == "torch"
+    assert any("deformable convolution: torch (asked torch" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.skipif(not _tv_available(), reason="torchvision.ops.deform_conv2d does not run beside this torch")
+def test_torchvision_dcn_equals_the_plain_reference_values_and_gradients():
+    torch.manual_seed(0)
+    ref = ModulatedDeformConv2d(6, 5, 3, stride=2, padding=1, bias=True, impl="torch").double()
+    ref.conv_offset.weight.data.normal_(0, 0.5)         # offsets of a few pixels, some leaving the image
+    ref.conv_offset.bias.data.normal_(0, 1.0)
+    tv = ModulatedDeformConv2d(6, 5, 3, stride=2, padding=1, bias=True, impl="torchvision").double()
+    tv.load_state_dict(ref.state_dict())
+    x = torch.randn(2, 6, 11, 13, dtype=torch.float64)
+    xr, xt = x.clone().requires_grad_(), x.clone().requires_grad_()
+    yr, yt = ref(xr), tv(xt)
+    torch.testing.assert_close(yt, yr)
+    g = torch.randn_like(yr)
+    yr.backward(g)
+    yt.backward(g)
+    torch.testing.assert_close(xt.grad, xr.grad)
+    for (name, pr), pt in zip(ref.named_parameters(), tv.parameters()):
+        torch.testing.assert_close(pt.grad, pr.grad, msg=name)

@@ -55,6 +55,7 @@ def test_overrides_parse_strings_and_native_values():
     ("model.grid.voxel_size", "0.4,0.4,0.4", "integer multiple"),
     ("model.backbone.dcn_stages", "true,true", "needs 4 values"),
     ("model.backbone.dcn_stages", "false,false,true,true", "bottleneck"),   # tiny is a ResNet-18
+    ("model.backbone.dcn_impl", "cuda", "dcn_impl must be one of"),
     ("name", "paper", "unknown config key"),
     ("loss.future_loss_steps", "0,7", "future_loss_steps"),
 ])
