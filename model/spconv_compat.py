@@ -13,6 +13,11 @@
    thread when their tensors are on the CPU (the thread count is restored afterwards); CUDA calls
    are untouched.
 
+3. **A clear error for the wrong build.** spconv's CPU build (the ``spconv`` package) given CUDA
+   tensors fails deep inside its kernels; the wrapped ops raise :class:`SpconvBuildError` first,
+   naming the build that fits torch's CUDA (``python -m cli.wheels check`` says the same; ``make
+   setup`` installs it). A missing spconv raises the same error at import.
+
 Every module of the model that uses spconv imports it through here (``from model.spconv_compat
 import spconv``).
 """
@@ -25,7 +30,19 @@ from typing import Any, Callable
 
 import torch
 
-__all__ = ["ensure_spconv_cpu_backward", "spconv"]
+__all__ = ["ensure_spconv_cpu_backward", "spconv", "SpconvBuildError", "cpu_build_on_cuda_error"]
+
+
+class SpconvBuildError(RuntimeError):
+    """The installed spconv build cannot run what it was given (or spconv is missing)."""
+
+
+def cpu_build_on_cuda_error(torch_cuda: str | None) -> SpconvBuildError:
+    """The error for CUDA tensors reaching spconv's CPU-only build under a torch with CUDA ``torch_cuda``."""
+    return SpconvBuildError(
+        f"spconv is its CPU-only build, but CUDA tensors reached it (torch {torch.__version__}, CUDA "
+        f"{torch_cuda}): install the spconv build for this CUDA (`python -m cli.wheels check` names it; "
+        f"`make setup` installs it, override SPCONV=spconv-cuXXX)")
 
 _PATCHED = False
 _STREAM_MODULES = ("spconv.pytorch.cppcore", "spconv.pytorch.ops", "spconv.pytorch.hash")
@@ -50,11 +67,14 @@ def _on_cuda(args: tuple, kwargs: dict) -> bool:
     return False
 
 
-def _serial_on_cpu(fn: Callable[..., Any]) -> Callable[..., Any]:
+def _serial_on_cpu(fn: Callable[..., Any], cpu_only_build: bool) -> Callable[..., Any]:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         threads = torch.get_num_threads()
-        if threads == 1 or _on_cuda(args, kwargs):
+        on_cuda = _on_cuda(args, kwargs)
+        if on_cuda and cpu_only_build:
+            raise cpu_build_on_cuda_error(torch.version.cuda)
+        if threads == 1 or on_cuda:
             return fn(*args, **kwargs)
         torch.set_num_threads(1)
         try:
@@ -71,15 +91,22 @@ def ensure_spconv_cpu_backward() -> None:
     global _PATCHED
     if _PATCHED:
         return
+    try:
+        importlib.import_module("spconv.pytorch")
+    except ImportError as exc:
+        raise SpconvBuildError(f"spconv is not installed ({exc}): `python -m cli.wheels extra` names the extra "
+                               f"for this torch (pip install -e '.[cpu]' on CPU, '.[cu124]' for CUDA 12.4, ...); "
+                               f"`make setup` installs it") from exc
     for name in _STREAM_MODULES:
         mod = importlib.import_module(name)
         if hasattr(mod, "get_current_stream"):
             mod.get_current_stream = _current_stream_or_null
     ops = importlib.import_module("spconv.pytorch.ops")
+    cpu_only = bool(importlib.import_module("spconv.cppconstants").CPU_ONLY_BUILD)
     for name in _CPU_SERIAL_OPS:
         fn = getattr(ops, name, None)
         if fn is not None and not getattr(fn, "__spconv_serial__", False):
-            setattr(ops, name, _serial_on_cpu(fn))
+            setattr(ops, name, _serial_on_cpu(fn, cpu_only))
     _PATCHED = True
 
 

@@ -82,3 +82,16 @@ def test_cpu_results_do_not_depend_on_thread_count():
         torch.set_num_threads(threads)
     for o in outs:
         assert torch.equal(o, serial)
+
+
+def test_installed_build_is_what_the_setup_table_says_and_the_cuda_error_names_the_fix():
+    from spconv.cppconstants import CPU_ONLY_BUILD
+
+    from cli.wheels import SPCONV_BUILDS, installed_spconv
+    from model.spconv_compat import cpu_build_on_cuda_error
+
+    (name,) = installed_spconv()
+    build = next(b for b in SPCONV_BUILDS if b.package == name)
+    assert CPU_ONLY_BUILD == (build.cuda is None)
+    msg = str(cpu_build_on_cuda_error("12.4"))
+    assert "CPU-only build" in msg and "CUDA 12.4" in msg and "cli.wheels check" in msg
