@@ -33,7 +33,9 @@ from model.config import paper_config  # noqa: E402
 from model.splat import gaussian_boxes, splat  # noqa: E402
 
 
-def _inputs(n: int, device: torch.device, seed: int = 0) -> list[torch.Tensor]:
+def splat_inputs(n: int, device: torch.device, seed: int = 0) -> list[torch.Tensor]:
+    """The benchmark's splatting inputs for `n` Gaussians (means, scales, rotations, opacities, semantics;
+    batch 1, drawn on the CPU from `seed`, so every device gets the same values), requiring grad."""
     g = torch.Generator().manual_seed(seed)
     m = paper_config().model
     lo, hi = torch.tensor(DEFAULT_GRID.range_min), torch.tensor(DEFAULT_GRID.range_max)
@@ -60,7 +62,7 @@ def _sync(device: torch.device) -> None:
 def measure(n: int, device: torch.device, repeats: int) -> dict:
     """Best-of-``repeats`` forward and backward seconds and peak memory for ``n`` Gaussians."""
     cfg = paper_config().model.splat
-    xs = _inputs(n, device)
+    xs = splat_inputs(n, device)
     with torch.no_grad():
         from model.gaussians import GaussianSet
 

@@ -17,6 +17,7 @@ import json
 import resource
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -28,6 +29,59 @@ from model.gaussianad import build_model, compute_losses  # noqa: E402
 from model.testing import make_synthetic_batch  # noqa: E402
 from model.train import build_optimizer  # noqa: E402
 from model.train_config import build_train_config  # noqa: E402
+
+
+def measure_train_step(preset: str, device: torch.device, amp: str = "off", batch_size: int = 1, steps: int = 3,
+                       warmup: int = 1, overrides: Sequence[str] = ()) -> dict:
+    """Seconds per optimizer step (after ``warmup`` steps) and peak memory of ``preset`` on ``device``.
+
+    ``amp`` (off, bf16, fp16) applies on CUDA only; ``overrides`` are ``model.*`` / ``loss.*`` words.
+    Peak memory is the CUDA caching allocator's ``max_memory_allocated`` over the timed steps, or the
+    process's peak resident set on CPU.
+    """
+    cfg = build_config(preset, dict(o.split("=", 1) for o in overrides))
+    torch.manual_seed(0)
+    model = build_model(cfg).to(device).train()
+    opt = build_optimizer(model, build_train_config({}))
+    batch = make_synthetic_batch(cfg, batch_size).to(device)
+    use_amp = device.type == "cuda" and amp != "off"
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp == "fp16")
+
+    def step() -> float:
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast("cuda", dtype=dtype) if use_amp else contextlib.nullcontext():
+            losses = compute_losses(model(batch), batch, cfg)
+        scaler.scale(losses.total).backward()
+        scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
+        scaler.step(opt)
+        scaler.update()
+        return float(losses.total.detach())
+
+    for _ in range(warmup):
+        step()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    t = time.perf_counter()
+    losses = [step() for _ in range(steps)]
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    seconds = (time.perf_counter() - t) / steps
+    peak = (torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda"
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    params = sum(p.numel() for p in model.parameters())
+    return {
+        "benchmark": "train_step", "preset": preset, "overrides": list(overrides), "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "torch_threads": torch.get_num_threads(), "amp": amp if use_amp else "off",
+        "batch_size": batch_size, "image_size": list(cfg.model.image_size),
+        "num_gaussians": cfg.model.num_gaussians, "label_grid": list(cfg.model.label_grid.shape),
+        "parameters": params, "seconds_per_step": round(seconds, 3), "steps_per_s": round(1 / seconds, 3),
+        "samples_per_s": round(batch_size / seconds, 3),
+        "peak_memory_MiB": round(peak, 1), "peak_memory_kind": "cuda_allocated" if device.type == "cuda" else "rss",
+        "losses": [round(v, 4) for v in losses]}
 
 
 def main() -> None:
@@ -43,50 +97,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    cfg = build_config(args.preset, dict(o.split("=", 1) for o in args.override))
-    torch.manual_seed(0)
-    model = build_model(cfg).to(device).train()
-    opt = build_optimizer(model, build_train_config({}))
-    batch = make_synthetic_batch(cfg, args.batch_size).to(device)
-    use_amp = device.type == "cuda" and args.amp != "off"
-    dtype = torch.bfloat16 if args.amp == "bf16" else torch.float16
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and args.amp == "fp16")
-
-    def step() -> float:
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast("cuda", dtype=dtype) if use_amp else contextlib.nullcontext():
-            losses = compute_losses(model(batch), batch, cfg)
-        scaler.scale(losses.total).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
-        scaler.step(opt)
-        scaler.update()
-        return float(losses.total.detach())
-
-    for _ in range(args.warmup):
-        step()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-    t = time.perf_counter()
-    losses = [step() for _ in range(args.steps)]
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    seconds = (time.perf_counter() - t) / args.steps
-    peak = (torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda"
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    params = sum(p.numel() for p in model.parameters())
-    print(json.dumps({
-        "benchmark": "train_step", "preset": args.preset, "overrides": args.override, "device": str(device),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-        "torch_threads": torch.get_num_threads(), "amp": args.amp if use_amp else "off",
-        "batch_size": args.batch_size, "image_size": list(cfg.model.image_size),
-        "num_gaussians": cfg.model.num_gaussians, "label_grid": list(cfg.model.label_grid.shape),
-        "parameters": params, "seconds_per_step": round(seconds, 3), "steps_per_s": round(1 / seconds, 3),
-        "samples_per_s": round(args.batch_size / seconds, 3),
-        "peak_memory_MiB": round(peak, 1), "peak_memory_kind": "cuda_allocated" if device.type == "cuda" else "rss",
-        "losses": [round(v, 4) for v in losses]}, indent=1))
+    print(json.dumps(measure_train_step(args.preset, torch.device(args.device), args.amp, args.batch_size,
+                                        args.steps, args.warmup, args.override), indent=1))
 
 
 if __name__ == "__main__":
