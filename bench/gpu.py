@@ -208,6 +208,7 @@ def _dcn_layer(rep: _Report, dev: torch.device, shape: tuple[int, int, int, int]
         rep.emit({"part": "dcn", "device": dev.type, "impl": impl, "shape": list(shape), "forward_s": round(fwd, 4),
                   "backward_s": round(bwd, 4), "total_s": round(fwd + bwd, 4), "peak_mem_mb": _peak_mb(dev)}, dev)
         x.grad = None
+        layer.zero_grad(set_to_none=True)
         y = layer(x)
         y.float().square().mean().backward()
         outputs[impl] = (y.detach().cpu(), x.grad.detach().cpu(), layer.conv_offset.weight.grad.detach().cpu())
@@ -352,7 +353,7 @@ def _tiny(rep: _Report, dev: torch.device, manifest: Path, split: str, steps: in
             packed = next(it)
             n += tcfg.batch_size
             if to_device:
-                packed.to(dev)
+                packed.to(dev, non_blocking=True)
         _sync(dev)
         rates[to_device] = n / (time.perf_counter() - t)
         with contextlib.suppress(Exception):
