@@ -19,6 +19,8 @@ every line measured on CUDA carries ``"gpu"`` (``torch.cuda.get_device_name``):
   synthetic world (built once into ``--work``: synth -> build-occ -> shard), the first and last
   losses, steps/s and samples/s; ``loader``: the loader alone on the same stream (samples/s, also
   with the transfer to the device), beside the step rate;
+- ``jpeg``: the six real 1600 x 900 nuScenes photos decoded by OpenCV on one CPU thread (the loader's
+  decoder) and by ``torchvision.io.decode_jpeg`` on each device where torchvision runs (nvJPEG on CUDA);
 - ``ddp``: DistributedDataParallel over NCCL (gloo on CPU) with one rank in this process, against
   plain training from the same seed; with two or more GPUs also ``torchrun`` of ``gaussianad-train``
   over all of them.
@@ -51,6 +53,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from loader import REALDATA  # noqa: E402
 from splat import measure as measure_splat  # noqa: E402
 from splat import splat_inputs  # noqa: E402
 from train import measure_train_step  # noqa: E402
@@ -61,7 +64,7 @@ from model.deform_conv import ModulatedDeformConv2d, resolve_dcn_impl, torchvisi
 from model.splat import splat  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("splat", "dcn", "paper", "tiny", "ddp")
+PARTS = ("splat", "dcn", "paper", "tiny", "jpeg", "ddp")
 VERSION = "v1.0-synth"
 
 
@@ -364,6 +367,50 @@ def _tiny(rep: _Report, dev: torch.device, manifest: Path, split: str, steps: in
               "train_samples_per_s_run": round(summary.samples_per_s, 3)}, dev)
 
 
+# -------------------------------------------------------------------------------------------- jpeg
+def _jpeg(rep: _Report, devices: list[torch.device], seconds: float) -> None:
+    """Decoding the six real 1600 x 900 nuScenes photos: OpenCV on one CPU thread (the loader's decoder)
+    against ``torchvision.io.decode_jpeg`` batched on the device, where torchvision runs; the number
+    that decides whether decoding should move to the GPU."""
+    import cv2
+    import numpy as np
+
+    photos = sorted((REALDATA / "nuscenes-keyframe" / "samples").glob("CAM_*/*.jpg"))
+    if not photos:
+        rep.emit({"part": "jpeg", "skipped": f"no real photos under {REALDATA.name}/nuscenes-keyframe"})
+        return
+    data = [p.read_bytes() for p in photos]
+
+    def rate(decode_all: Callable[[], None], device: torch.device) -> float:
+        decode_all()                                # warm-up
+        n, t = 0, time.perf_counter()
+        while time.perf_counter() - t < seconds:
+            decode_all()
+            n += len(data)
+        _sync(device)
+        return n / (time.perf_counter() - t)
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        cpu_rate = rate(lambda: [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in data],
+                        torch.device("cpu"))
+    finally:
+        cv2.setNumThreads(threads)
+    rep.emit({"part": "jpeg", "device": "cpu", "decoder": "opencv", "threads": 1, "images": len(data),
+              "image_size": [900, 1600], "images_per_s": round(cpu_rate, 1)})
+    try:
+        from torchvision.io import decode_jpeg
+    except Exception as exc:
+        rep.emit({"part": "jpeg", "decoder": "torchvision", "skipped": torchvision_status(), "error_import": str(exc)[:200]})
+        return
+    tensors = [torch.frombuffer(bytearray(b), dtype=torch.uint8) for b in data]
+    for dev in devices:
+        r = rate(lambda dev=dev: decode_jpeg(tensors, device=dev), dev)
+        rep.emit({"part": "jpeg", "device": dev.type, "decoder": "torchvision.io.decode_jpeg", "images": len(data),
+                  "batched": True, "images_per_s": round(r, 1)}, dev)
+
+
 # --------------------------------------------------------------------------------------------- ddp
 def _free_port() -> int:
     with socket.socket() as s:
@@ -502,6 +549,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             steps = args.tiny_steps
             rep.run("tiny_train", lambda dev=dev, steps=steps: _tiny(rep, dev, shards(), args.split, steps,
                                                                      args.override, args.work, args.loader_batches))
+    if "jpeg" in parts:
+        rep.run("jpeg", lambda: _jpeg(rep, devices, 2.0))
     if "ddp" in parts:
         for dev in devices:
             rep.run("ddp", lambda dev=dev: _ddp_one_rank(rep, dev, args.ddp_steps, args.override))

@@ -32,7 +32,7 @@ def _parts(lines: list[dict], part: str) -> list[dict]:
 @pytest.mark.slow
 def test_cpu_parts_print_json_lines_and_exit_0(tmp_path):
     out = tmp_path / "gpu.jsonl"
-    proc, lines = _run(tmp_path, "--parts", "splat,dcn", "--gaussians", "300", "--repeats", "1", "--out", str(out))
+    proc, lines = _run(tmp_path, "--parts", "splat,dcn,jpeg", "--gaussians", "300", "--repeats", "1", "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert [json.loads(line) for line in out.read_text().splitlines()] == lines
     (env,) = _parts(lines, "env")
@@ -45,7 +45,10 @@ def test_cpu_parts_print_json_lines_and_exit_0(tmp_path):
     assert sp["gaussians"] == 300 and sp["voxels"] == 640_000 and sp["box_pairs"] > 0 and sp["total_s"] > 0
     dcn = [r for r in _parts(lines, "dcn") if r["device"] == "cpu"]
     assert {r["impl"] for r in dcn} == {"torch"} | ({"torchvision"} if env["dcn_auto"] == "torchvision" else set())
-    assert not _parts(lines, "error") and all("error" not in r for r in lines)
+    jpeg = [r for r in _parts(lines, "jpeg") if r.get("decoder") == "opencv"]
+    if (REPO.parent / "shared" / "realdata" / "nuscenes-keyframe").is_dir():
+        assert jpeg[0]["images"] == 6 and jpeg[0]["images_per_s"] > 0
+    assert all("error" not in r for r in lines)
 
 
 @pytest.mark.slow
