@@ -1,6 +1,6 @@
 """The GPU check: every CUDA path of the trainer, measured against the CPU path in one run; JSON lines.
 
-One line per measurement (``"part"`` says which), printed as it finishes and appended to ``--out``;
+One line per measurement (``"part"`` says which), printed as it finishes and written to ``--out``;
 every line measured on CUDA carries ``"gpu"`` (``torch.cuda.get_device_name``):
 
 - ``env``: torch and its CUDA, the GPUs, the spconv build and whether it fits (``cli.wheels``), the
@@ -76,6 +76,7 @@ class _Report:
         self.failed = False
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text("")                      # one run per file
 
     def emit(self, record: dict, device: Optional[torch.device] = None) -> None:
         if device is not None and device.type == "cuda":
@@ -506,7 +507,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="model.* / loss.* override for the tiny and ddp parts (repeatable)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    ap.add_argument("--out", type=Path, default=None, help="also append the JSON lines to this file")
+    ap.add_argument("--out", type=Path, default=None, help="also write the JSON lines to this file (replaced)")
     args = ap.parse_args(argv)
     parts = [p for p in args.parts.split(",") if p]
     unknown = sorted(set(parts) - set(PARTS))

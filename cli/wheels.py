@@ -25,6 +25,7 @@ import argparse
 import os
 import re
 import sys
+import warnings
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Optional, Sequence
@@ -192,7 +193,9 @@ def torchvision_spec(torch_version: str) -> Optional[str]:
 
 def _torch() -> tuple[str, Optional[str]]:
     try:
-        import torch
+        with warnings.catch_warnings():   # before numpy is installed torch warns that it misses it
+            warnings.simplefilter("ignore")
+            import torch
     except ImportError as exc:
         raise WheelError("torch is not installed: install torch first (make setup does)") from exc
     return torch.__version__, torch.version.cuda

@@ -48,8 +48,11 @@ def _torchvision_op() -> tuple[Optional[Callable[..., Tensor]], str]:
         import torchvision
         from torchvision.ops import deform_conv2d as tv_deform_conv2d
 
-        x = torch.zeros(1, 1, 3, 3)
-        tv_deform_conv2d(x, torch.zeros(1, 2, 3, 3), torch.zeros(1, 1, 1, 1), mask=torch.ones(1, 1, 3, 3))
+        # A CPU-only torchvision beside a CUDA torch imports and runs on the CPU: try every device kind.
+        for dev in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
+            x = torch.zeros(1, 1, 3, 3, device=dev)
+            tv_deform_conv2d(x, torch.zeros(1, 2, 3, 3, device=dev), torch.zeros(1, 1, 1, 1, device=dev),
+                             mask=torch.ones(1, 1, 3, 3, device=dev))
     except Exception as exc:  # a torchvision built for another torch raises RuntimeError / OSError, not only ImportError
         return None, f"torchvision unusable beside torch {torch.__version__}: {type(exc).__name__}: {exc}"[:300]
     return tv_deform_conv2d, f"torchvision {torchvision.__version__}"
