@@ -13,8 +13,8 @@ every line measured on CUDA carries ``"gpu"`` (``torch.cuda.get_device_name``):
   agreement; ``backbone``: the paper's ResNet-101-DCN forward + backward with each (CUDA, bf16);
 - ``paper_train``: one ``paper`` training step (forward, losses, backward, AdamW) at batch 1 and 2
   with bf16 autocast: seconds per step and ``torch.cuda.max_memory_allocated`` (``fits: false`` on
-  out-of-memory); ``paper_infer``: inference with and without pruning (and on the CPU with CUDA
-  present, or with ``--cpu-paper``);
+  out-of-memory); ``paper_infer``: inference with and without pruning (and, at the first
+  ``--prune-ratios`` value, on the CPU: with CUDA present, or with ``--cpu-paper``);
 - ``tiny_train``: ``tiny`` trained ``--tiny-steps`` steps by the real trainer from shards of the
   synthetic world (built once into ``--work``: synth -> build-occ -> shard), the first and last
   losses, steps/s and samples/s; ``loader``: the loader alone on the same stream (samples/s, also
@@ -248,7 +248,8 @@ def _backbone(rep: _Report, dev: torch.device, amp: str, repeats: int) -> None:
             continue
         finally:
             net.zero_grad(set_to_none=True)
-        rep.emit({"part": "backbone", "device": dev.type, "impl": impl, "amp": amp, "images": [6, *m.image_size],
+        rep.emit({"part": "backbone", "device": dev.type, "impl": impl, "amp": amp if dev.type == "cuda" else "off",
+                  "images": [6, *m.image_size],
                   "fits": True, "forward_s": round(fwd, 4), "backward_s": round(bwd, 4),
                   "step_s": round(fwd + bwd, 4), "peak_mem_mb": _peak_mb(dev)}, dev)
         del net
@@ -544,7 +545,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                                                         args.paper_steps))
             rep.run("paper_infer", lambda: _paper_infer(rep, gpu, ratios, "bf16", args.repeats))
         if cuda or args.cpu_paper:
-            rep.run("paper_infer", lambda: _paper_infer(rep, cpu, ratios, "off", 1))
+            rep.run("paper_infer", lambda: _paper_infer(rep, cpu, ratios[:1], "off", 1))  # minutes on a CPU: one
     if "tiny" in parts:
         for dev in devices:
             steps = args.tiny_steps
