@@ -139,7 +139,8 @@ def spconv_mismatch(torch_version: str, torch_cuda: Optional[str], installed: Se
         want = None
         if not names:
             return str(exc)
-    fix = (f"run `pip uninstall -y {' '.join(names)}` and `pip install '{_BY_NAME[want].requirement}'` "
+    remove = names + [_BY_NAME[n].cumm for n in names if n in _BY_NAME]
+    fix = (f"run `pip uninstall -y {' '.join(remove)}` and `pip install '{_BY_NAME[want].requirement}'` "
            f"(or `make setup`)") if want else "see the message above"
     if not names:
         return f"no spconv is installed for {torch_desc}: `pip install '{_BY_NAME[want].requirement}'`"

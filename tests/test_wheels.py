@@ -60,6 +60,7 @@ def test_matching_builds_have_no_mismatch():
 def test_cuda_build_beside_cpu_torch_is_reported_with_the_fix():
     msg = spconv_mismatch("2.13.0+cpu", None, ["spconv-cu124"])
     assert "spconv-cu124" in msg and "no CUDA" in msg and "pip install 'spconv>=2.3.8'" in msg
+    assert "pip uninstall -y spconv-cu124 cumm-cu124" in msg
 
 
 def test_cpu_build_beside_cuda_torch_is_reported():
