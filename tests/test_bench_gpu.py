@@ -67,6 +67,7 @@ def test_tiny_training_loader_and_ddp_parts_on_cpu(tmp_path):
     assert ddp["max_param_diff_vs_plain"] <= 1e-6   # one DDP rank trains exactly like plain training
 
 
+@pytest.mark.slow
 def test_a_failing_part_is_an_error_line_and_exit_1_and_unknown_parts_are_refused(tmp_path):
     proc, lines = _run(tmp_path, "--parts", "tiny", "--shards", str(tmp_path / "missing" / "manifest.json"))
     assert proc.returncode == 1

@@ -116,6 +116,7 @@ def test_cli_prints_the_extra_and_takes_the_override_from_the_environment():
     assert proc.returncode == 2 and "not a known spconv build" in proc.stderr
 
 
+@pytest.mark.slow
 def test_cli_check_accepts_this_environment_and_refuses_a_contradicting_override():
     import torch
 
