@@ -25,7 +25,7 @@ every line measured on CUDA carries ``"gpu"`` (``torch.cuda.get_device_name``):
   plain training from the same seed; with two or more GPUs also ``torchrun`` of ``gaussianad-train``
   over all of them.
 
-    .venv/bin/python bench/gpu.py [--parts splat,dcn,paper,tiny,ddp] [--out bench_out/gpu-check.jsonl]
+    .venv/bin/python bench/gpu.py [--parts splat,dcn,paper,tiny,jpeg,ddp] [--out bench_out/gpu-check.jsonl]
     make gpu-check                      # the same, after checking the installed wheels
 
 Exit status: 0 when every part ran (an out-of-memory step is a result, not a failure), 1 when a part
