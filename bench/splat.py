@@ -34,8 +34,8 @@ from model.splat import gaussian_boxes, splat  # noqa: E402
 
 
 def splat_inputs(n: int, device: torch.device, seed: int = 0) -> list[torch.Tensor]:
-    """The benchmark's splatting inputs for `n` Gaussians (means, scales, rotations, opacities, semantics;
-    batch 1, drawn on the CPU from `seed`, so every device gets the same values), requiring grad."""
+    """The benchmark's splatting inputs for ``n`` Gaussians (means, scales, rotations, opacities, semantics;
+    batch 1, drawn on the CPU from ``seed``, so every device gets the same values), requiring grad."""
     g = torch.Generator().manual_seed(seed)
     m = paper_config().model
     lo, hi = torch.tensor(DEFAULT_GRID.range_min), torch.tensor(DEFAULT_GRID.range_max)
