@@ -10,7 +10,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["CosineSchedule", "lr_factor"]
+__all__ = ["CosineSchedule", "lr_factor", "bounded_warmup"]
+
+
+def bounded_warmup(total_steps: int, warmup_steps: int, max_fraction: float) -> int:
+    """The warm-up a run of ``total_steps`` gets: ``warmup_steps``, at most ``max_fraction`` of the run.
+
+    So a short run (a demo, a probe) never spends its budget warming up: 500 asked warm-up steps
+    in a 600-step run with ``max_fraction`` 0.1 become 60.
+
+    Args:
+        total_steps: optimizer steps of the run (>= 1).
+        warmup_steps: the warm-up asked for (>= 0).
+        max_fraction: the largest share of the run spent warming up, in ``[0, 1]``.
+    Returns:
+        ``min(warmup_steps, floor(max_fraction * total_steps))``, an int in ``[0, total_steps]``.
+    """
+    if total_steps < 1 or warmup_steps < 0 or not 0 <= max_fraction <= 1:
+        raise ValueError(f"bounded_warmup needs total_steps >= 1, warmup_steps >= 0, max_fraction in [0, 1]; got "
+                         f"{total_steps}, {warmup_steps}, {max_fraction}")
+    return min(warmup_steps, int(math.floor(max_fraction * total_steps + 1e-9)))
 
 
 def lr_factor(step: int, total_steps: int, warmup_steps: int, warmup_start: float, min_ratio: float) -> float:

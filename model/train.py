@@ -63,7 +63,7 @@ from model.distributed import (
 )
 from model.gaussianad import build_model, compute_losses
 from model.loader import DataSource, StreamConfig, build_loader
-from model.schedule import CosineSchedule
+from model.schedule import CosineSchedule, bounded_warmup
 from model.temporal import TemporalFrame, TemporalState
 from model.train_config import TrainConfig, train_config_from_dict
 
@@ -161,7 +161,8 @@ def stream_config(run: TrainRun, rank: int, world_size: int, step: int, micro_ba
 
 
 def _schedule(cfg: TrainConfig) -> CosineSchedule:
-    return CosineSchedule(cfg.steps, min(cfg.warmup_steps, cfg.steps), cfg.warmup_start, cfg.min_lr_ratio)
+    return CosineSchedule(cfg.steps, bounded_warmup(cfg.steps, cfg.warmup_steps, cfg.warmup_max_fraction),
+                          cfg.warmup_start, cfg.min_lr_ratio)
 
 
 def _autocast(ctx: DistContext, cfg: TrainConfig):

@@ -32,6 +32,8 @@ class TrainConfig:
         weight_decay: AdamW weight decay, on every parameter (GaussianFormer's optimiser setting).
         betas, eps: AdamW moments and epsilon.
         warmup_steps, warmup_start: linear warm-up length and its starting factor.
+        warmup_max_fraction: the warm-up is cut to at most this share of ``steps``
+            (:func:`model.schedule.bounded_warmup`), so no run spends its budget warming up.
         min_lr_ratio: the cosine ends at ``lr x min_lr_ratio``.
         grad_clip: max global gradient norm (0 disables clipping; the norm is still logged).
         amp: ``off``, ``bf16`` or ``fp16`` autocast on CUDA (ignored on CPU, which trains in fp32).
@@ -73,6 +75,7 @@ class TrainConfig:
     eps: float = 1e-8
     warmup_steps: int = 500
     warmup_start: float = 1.0 / 3.0
+    warmup_max_fraction: float = 0.1
     min_lr_ratio: float = 1e-3
     grad_clip: float = 35.0
     amp: str = "bf16"
@@ -107,6 +110,8 @@ class TrainConfig:
             problems.append("train.lr must be > 0 and backbone_lr_mult, weight_decay, grad_clip >= 0")
         if not 0 < self.warmup_start <= 1 or not 0 <= self.min_lr_ratio <= 1:
             problems.append("train.warmup_start must lie in (0, 1] and train.min_lr_ratio in [0, 1]")
+        if not 0 <= self.warmup_max_fraction <= 1:
+            problems.append(f"train.warmup_max_fraction must lie in [0, 1], got {self.warmup_max_fraction}")
         if self.amp not in AMP_MODES:
             problems.append(f"train.amp must be one of {AMP_MODES}, got {self.amp!r}")
         if self.resume_data not in RESUME_DATA_MODES:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from model.schedule import CosineSchedule, lr_factor
+from model.schedule import CosineSchedule, bounded_warmup, lr_factor
 from model.train_config import TrainConfig, build_train_config, train_config_from_dict
 
 
@@ -24,6 +24,28 @@ def test_schedule_without_warmup_starts_at_the_peak():
     assert lr_factor(0, 100, 0, 0.5, 0.0) == pytest.approx(1.0)
     with pytest.raises(ValueError):
         CosineSchedule(total_steps=0, warmup_steps=0, warmup_start=0.1, min_ratio=0.0)
+
+
+def test_warmup_is_bounded_by_a_fraction_of_the_run():
+    assert bounded_warmup(600, 500, 0.1) == 60       # a short run does not spend its budget warming up
+    assert bounded_warmup(60, 500, 0.1) == 6
+    assert bounded_warmup(20_000, 500, 0.1) == 500   # a long run keeps the warm-up it asked for
+    assert bounded_warmup(5, 500, 0.1) == 0
+    assert bounded_warmup(100, 30, 1.0) == 30
+    assert bounded_warmup(100, 30, 0.0) == 0
+    for bad in ((0, 10, 0.1), (10, -1, 0.1), (10, 10, 1.5)):
+        with pytest.raises(ValueError):
+            bounded_warmup(*bad)
+
+
+def test_default_train_config_reaches_its_peak_lr_early_in_a_short_run():
+    from model.train import _schedule
+
+    cfg = build_train_config({"steps": 60})
+    s = _schedule(cfg)
+    assert s.warmup_steps <= 6 and s.factor(6) == pytest.approx(1.0, abs=0.01)
+    with pytest.raises(ValueError, match="warmup_max_fraction"):
+        build_train_config({"warmup_max_fraction": "2"})
 
 
 def test_overrides_parse_to_the_field_types():
