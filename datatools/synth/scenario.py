@@ -1,5 +1,6 @@
-"""One scene's story: the ego's route (straight through, or turning, at an intersection) and the agents
-spawned along it, with no two bodies ever overlapping at any instant of the scene.
+"""One scene's story: the ego's drive (straight through or turning at an intersection, changing lanes,
+cruising, stopping, starting or slowing down) and the agents spawned along it, with no two bodies ever
+overlapping at any instant of the scene.
 """
 
 from __future__ import annotations
@@ -37,11 +38,19 @@ _TURN_LEFT, _STRAIGHT, _TURN_RIGHT = 1, 0, -1
 
 
 def plan_route(town: TownLayout, duration: float, turn: int, rng: np.random.Generator) -> EgoPath:
-    """The ego's path for a scene of ``duration`` seconds.
+    """The ego's path and speed profile for a scene of ``duration`` seconds.
 
-    The ego keeps to the inner lane of its direction. A straight scene crosses an intersection at
-    mid-scene; a turning scene (``turn`` +1 left, -1 right) is placed so that the quarter-circle turn
-    lies in the middle of the scene, so even a short scene sees most of the 90 degrees.
+    Every scene drives differently (all drawn from ``rng``, so a seed gives the same drive):
+
+    - speed: a cruise speed (3-11 m/s straight, 3.5-6 m/s turning) and a behaviour: keep it
+      (within +-15 %), stop (brake at 2-3.5 m/s^2 to a standstill, wait 1-3 s, pull away at
+      1.5-2.5 m/s^2), start from a standstill, or slow down; a turning scene never stops, so it
+      still sees most of its 90 degrees;
+    - lane: straight scenes start in the inner or the outer lane of their direction and, in about
+      half of them, change to the other lane (an S-curve of two arcs over about 2.5 s of driving) when
+      the scene is long enough to hold the whole manoeuvre; turning scenes keep to the inner lane;
+    - turns: a straight scene crosses an intersection at mid-scene; a turning scene (``turn`` +1
+      left, -1 right) is placed so that the quarter-circle turn lies in the middle of the scene.
 
     Args:
         town: the road layout.
@@ -50,20 +59,28 @@ def plan_route(town: TownLayout, duration: float, turn: int, rng: np.random.Gene
         rng: seeded generator.
     """
     hw, lw = town.road_half_width, town.lane_width
-    speed = rng.uniform(6.0, 8.0) if turn == _STRAIGHT else (5.5 if turn == _TURN_LEFT else 4.5)
+    knots = _speed_profile(duration, turn, rng)
+    outer = (town.lanes_per_direction - 0.5) * lw
+    start_lateral, lane_change = lw / 2, 0.0
+    if turn == _STRAIGHT and town.lanes_per_direction > 1:
+        start_lateral = lw / 2 if rng.uniform() < 0.5 else outer
+        if rng.uniform() < 0.5:
+            lane_change = (outer if start_lateral == lw / 2 else lw / 2) - start_lateral
+    change_at = rng.uniform(0.15, 0.5)
     margin = town.half_extent - 45.0
     candidates = [tuple(c) for c in rng.permutation(np.array(town.intersections()))]
     candidates.append((0.0, 0.0))
+    probe = EgoPath((0.0, 0.0), 0.0, ((1.0, 0.0),), knots[0][1], speed_knots=knots)
+    length = float(probe.arc_length(np.array([duration]))[0])
+    segments_lc = _lane_change(length, lane_change, change_at, length / max(duration, 1e-6))
     for cx, cy in candidates:
         heading = float(rng.integers(4)) * np.pi / 2
         d = np.array([np.cos(heading), np.sin(heading)])
         right = np.array([np.sin(heading), -np.cos(heading)])
-        lane = np.array([cx, cy]) + right * (lw / 2)
-        probe = EgoPath((0.0, 0.0), 0.0, ((1.0, 0.0),), speed)
-        length = float(probe.arc_length(np.array([duration]))[0])
+        lane = np.array([cx, cy]) + right * start_lateral
         if turn == _STRAIGHT:
             start = lane - d * (length / 2)
-            segments: tuple[tuple[float, float], ...] = ((length + 100.0, 0.0),)
+            segments = segments_lc
         else:
             radius = hw + lw / 2 if turn == _TURN_LEFT else hw - lw / 2
             arc = radius * np.pi / 2
@@ -71,11 +88,57 @@ def plan_route(town: TownLayout, duration: float, turn: int, rng: np.random.Gene
             entry = lane - d * hw
             start = entry - d * approach
             segments = ((approach, 0.0), (arc, turn / radius), (max(length, 10.0) + 100.0, 0.0))
-        path = EgoPath((float(start[0]), float(start[1])), heading, segments, speed)
+        path = EgoPath((float(start[0]), float(start[1])), heading, segments, knots[0][1], speed_knots=knots)
         poses = path.pose(np.linspace(-0.5, duration + 0.5, 50))
         if np.all(np.abs(poses[:, :2]) < margin):
             return path
     raise AssertionError("the town's central intersection always fits a route")  # pragma: no cover
+
+
+_STOP, _START, _SLOW = "stop", "start", "slow"
+
+
+def _speed_profile(duration: float, turn: int, rng: np.random.Generator) -> tuple[tuple[float, float], ...]:
+    """Speed knots ``((t, v), ...)`` (s, m/s) of one scene; see :func:`plan_route`."""
+    v = float(rng.uniform(3.0, 11.0) if turn == _STRAIGHT else rng.uniform(3.5, 6.0))
+    behaviours = ("cruise", _STOP, _START, _SLOW) if turn == _STRAIGHT else ("cruise", _SLOW)
+    what = behaviours[int(rng.integers(len(behaviours)))]
+    end = max(duration, 0.5) + 1.0
+    if what == _STOP:
+        brake_from = float(rng.uniform(0.0, 0.3)) * duration
+        t_stop = brake_from + v / float(rng.uniform(2.0, 3.5))
+        wait = float(rng.uniform(1.0, 3.0))
+        go = t_stop + wait + v / float(rng.uniform(1.5, 2.5))
+        knots = [(0.0, v), (brake_from, v), (t_stop, 0.0), (t_stop + wait, 0.0), (go, v)]
+    elif what == _START:
+        t0 = float(rng.uniform(0.0, 0.4)) * duration
+        knots = [(0.0, 0.0), (t0, 0.0), (t0 + v / float(rng.uniform(1.5, 2.5)), v)]
+    elif what == _SLOW:
+        knots = [(0.0, v), (end, v * float(rng.uniform(0.3, 0.6)))]
+    else:
+        knots = [(0.0, v), (end, v * float(rng.uniform(0.85, 1.15)))]
+    out: list[tuple[float, float]] = []
+    for t, speed in knots:
+        if not out or t > out[-1][0] + 1e-6:
+            out.append((float(t), float(speed)))
+    return tuple(out)
+
+
+def _lane_change(length: float, shift: float, at: float, mean_speed: float) -> tuple[tuple[float, float], ...]:
+    """Path segments of a straight drive of ``length`` m with a lateral ``shift`` (m, + left) as an
+    S-curve of two equal opposite arcs starting at ``at`` (fraction of ``length``); a plain straight
+    line when ``shift`` is 0 or the manoeuvre (about 2.5 s of driving, 12-30 m) does not fit."""
+    straight = ((length + 100.0, 0.0),)
+    span = float(np.clip(2.5 * mean_speed, 12.0, 30.0))
+    begin = at * length
+    if shift == 0.0 or begin + span > 0.9 * length:
+        return straight
+    # Two arcs of angle theta and radius r: lateral 2 r (1 - cos theta), longitudinal 2 r sin theta.
+    theta = 2.0 * float(np.arctan(abs(shift) / span))
+    radius = span / (2.0 * np.sin(theta))
+    k = float(np.sign(shift)) / radius
+    arc = radius * theta
+    return ((begin, 0.0), (arc, k), (arc, -k), (length + 100.0, 0.0))
 
 
 @dataclass(frozen=True)

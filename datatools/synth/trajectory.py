@@ -1,4 +1,5 @@
-"""The ego vehicle's drive: a path of straight lines and circular arcs, and a smooth speed profile.
+"""The ego vehicle's drive: a path of straight lines and circular arcs, and a speed profile (a smooth
+sinusoid, or piecewise linear: stops, starts, slowing down).
 
 Poses are of the ego frame's origin (on the road centre line of the car, at the rear axle, on the
 road surface's plane ``z = 0`` of the ego frame), heading along the path, in the town frame. The path
@@ -26,6 +27,9 @@ class EgoPath:
         speed: mean speed, m/s.
         speed_wobble: relative amplitude of a sinusoidal speed change (gives non-zero acceleration).
         wobble_period: seconds.
+        speed_knots: ``((t, v), ...)`` a piecewise-linear speed profile (seconds from the first
+            keyframe, m/s >= 0; the first at ``t = 0``, times increasing) that replaces the
+            sinusoid; constant at the end speeds outside the knots. Empty: the sinusoid.
     """
 
     start: tuple[float, float]
@@ -34,15 +38,32 @@ class EgoPath:
     speed: float
     speed_wobble: float = 0.1
     wobble_period: float = 8.0
+    speed_knots: tuple[tuple[float, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.speed_knots:
+            kt, kv = np.asarray(self.speed_knots, np.float64).T
+            if kt[0] != 0.0 or np.any(np.diff(kt) <= 0) or np.any(kv < 0):
+                raise ValueError(f"speed_knots must start at t = 0 with increasing times and speeds >= 0, "
+                                 f"got {self.speed_knots}")
 
     def arc_length(self, t: np.ndarray) -> np.ndarray:
         """Distance driven after ``t`` seconds (``t`` may be negative), metres; ``v(t) = v0 (1 + a sin wt)``."""
         t = np.asarray(t, np.float64)
+        if self.speed_knots:
+            kt, kv = np.asarray(self.speed_knots, np.float64).T
+            at_knots = np.concatenate([[0.0], np.cumsum(np.diff(kt) * (kv[:-1] + kv[1:]) / 2)])
+            i = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, len(kt) - 1)
+            # Trapezoid from the knot before t (before the first knot: the first speed, constant).
+            return at_knots[i] + (t - kt[i]) * (kv[i] + np.interp(t, kt, kv)) / 2
         w = 2 * np.pi / self.wobble_period
         return self.speed * (t + self.speed_wobble * (1 - np.cos(w * t)) / w)
 
     def speed_at(self, t: np.ndarray) -> np.ndarray:
         """Speed at ``t``, m/s."""
+        if self.speed_knots:
+            kt, kv = np.asarray(self.speed_knots, np.float64).T
+            return np.interp(np.asarray(t, np.float64), kt, kv)
         w = 2 * np.pi / self.wobble_period
         return self.speed * (1 + self.speed_wobble * np.sin(w * np.asarray(t, np.float64)))
 
