@@ -1,5 +1,8 @@
 """`gaussianad-eval`: evaluate a checkpoint on shards; write a metrics JSON and print a table.
 
+Beside the model it scores input-free baselines fitted on the manifest's ``train`` split (per-voxel
+occupancy prior, Copy & Paste oracle, per-command mean plan, constant velocity), under ``baselines``.
+
     gaussianad-eval --checkpoint RUN/checkpoints/step-00002000.pt --manifest S/manifest.json --split val \\
         --out RUN/eval.json [--dataroot D] [--render 4]
 """
@@ -29,10 +32,12 @@ def eval_command(
     render_dir: Optional[Path] = typer.Option(None, help="folder for those pictures (default: eval_pictures "
                                               "beside --out)"),
     progress: bool = typer.Option(True, help="show a progress bar"),
+    baseline_split: str = typer.Option("train", help="the manifest split whose labels fit the input-free baselines"),
+    baselines: bool = typer.Option(True, help="score the input-free baselines beside the model"),
 ) -> None:
     """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
     from datatools.errors import DataError
-    from model.evaluate import EvalConfig, evaluate, format_table, write_report
+    from model.evaluate import EvalConfig, evaluate, format_table, training_split_source, write_report
     from model.loader import resolve_data_source
 
     if not checkpoint.is_file():
@@ -44,8 +49,13 @@ def eval_command(
     try:
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
         pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
+        train_data = training_split_source(data, baseline_split) if baselines else None
+        if baselines and train_data is None:
+            typer.echo(f"no {baseline_split!r} split in the shards' manifest: no baselines", err=True)
+        elif train_data is not None and split == baseline_split:
+            typer.echo(f"evaluating the {split!r} split the baselines are fitted on: they see its labels", err=True)
         report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device, max_samples, progress, render,
-                                     pictures if render else None))
+                                     pictures if render else None, train_data))
     except DataError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -15,6 +15,12 @@ image transform, and each metric takes the samples that have its labels:
 
 Predictions on a coarser grid than the labels are compared at the label resolution (each predicted
 voxel covers its block of label voxels), so numbers are comparable across model grids.
+
+Beside the model, the same samples score the input-free baselines of :mod:`model.metrics.baselines`,
+fitted on the training split's labels (``EvalConfig.baseline_data``): the per-voxel occupancy prior
+(also as a forecast), Copy & Paste of the present labels (an oracle: it reads the current ground
+truth), the per-command mean plan and constant velocity (which uses the ego's own past). The table
+marks every model row that does not beat its prior.
 """
 
 from __future__ import annotations
@@ -31,28 +37,32 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from datatools.classes import OCC_NOISE
 from datatools.errors import DataError
+from datatools.supervision import OCC_UNKNOWN
 from model.batch import Batch
 from model.checkpoint import load_checkpoint
 from model.config import GaussianADConfig, config_from_dict
 from model.gaussianad import build_model
 from model.label_pool import pool_factor
 from model.loader import DataSource
+from model.metrics.baselines import TrainingPriors, constant_velocity_plan, fit_training_priors
 from model.metrics.detection import (
     DetectionPrediction,
     DetectionResult,
     evaluate_detection_from_arrays,
     evaluate_detection_with_dataroot,
 )
-from model.metrics.forecasting import ForecastAccumulator
+from model.metrics.forecasting import ForecastAccumulator, ForecastResult
 from model.metrics.map_ap import MapAPAccumulator
-from model.metrics.occupancy import OccupancyAccumulator
-from model.metrics.planning import BevGrid, PlanningAccumulator, future_obstacles
+from model.metrics.occupancy import OccupancyAccumulator, OccupancyResult
+from model.metrics.planning import BevGrid, PlanningAccumulator, PlanningResult, future_obstacles
 from model.packed import pack_samples
 from model.temporal import TemporalState
 from shards.reader import open_shards
 
-__all__ = ["EvalConfig", "EvalReport", "evaluate", "format_table", "upsample_labels", "write_report"]
+__all__ = ["EvalConfig", "EvalReport", "BaselineReport", "evaluate", "format_table", "upsample_labels",
+           "write_report", "training_split_source"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +79,8 @@ class EvalConfig:
         progress: show a progress bar.
         render: prediction-versus-truth pictures of the first ``render`` samples (0: none).
         render_dir: where those PNGs go (required when ``render`` > 0).
+        baseline_data: the training split's shards the input-free baselines are fitted on (None: no
+            baselines; see :func:`training_split_source`).
     """
 
     checkpoint: Path
@@ -80,6 +92,44 @@ class EvalConfig:
     progress: bool = True
     render: int = 0
     render_dir: Optional[Path] = None
+    baseline_data: Optional[DataSource] = None
+
+
+@dataclass(frozen=True)
+class BaselineReport:
+    """The input-free baselines on the evaluated samples (None where no sample had the labels).
+
+    Attributes:
+        source: the training shards they were fitted on; num_train_occupancy / num_train_planning:
+            training samples with those labels.
+        occupancy_prior_all, occupancy_prior_camera: the per-voxel prior (all voxels, mask_camera).
+        forecast_prior: the same prior as the forecast of every future step.
+        forecast_copy_paste: the present labels as the forecast (oracle: reads the current GT).
+        plan_command_mean: the mean training trajectory of the sample's driving command.
+        plan_constant_velocity: constant velocity from the ego's own history (uses ego state).
+    """
+
+    source: str
+    num_train_occupancy: int
+    num_train_planning: int
+    occupancy_prior_all: Optional[OccupancyResult]
+    occupancy_prior_camera: Optional[OccupancyResult]
+    forecast_prior: Optional[ForecastResult]
+    forecast_copy_paste: Optional[ForecastResult]
+    plan_command_mean: Optional[PlanningResult]
+    plan_constant_velocity: Optional[PlanningResult]
+
+    def to_dict(self) -> dict:
+        def d(x):
+            return None if x is None else x.to_dict()
+
+        return {"source": self.source, "num_train_samples": {"occupancy": self.num_train_occupancy,
+                                                             "planning": self.num_train_planning},
+                "occupancy": {"prior": {"all": d(self.occupancy_prior_all),
+                                        "camera_mask": d(self.occupancy_prior_camera)}},
+                "forecasting": {"prior": d(self.forecast_prior), "copy_paste_oracle": d(self.forecast_copy_paste)},
+                "planning": {"command_mean": d(self.plan_command_mean),
+                             "constant_velocity_uses_ego_state": d(self.plan_constant_velocity)}}
 
 
 @dataclass(frozen=True)
@@ -93,6 +143,7 @@ class EvalReport:
             sample had the labels).
         detection: the devkit's mAP / NDS (None when no sample had boxes).
         counts: samples that had each metric's labels.
+        baselines: the input-free baselines on the same samples (None without training labels).
     """
 
     checkpoint: str
@@ -105,6 +156,7 @@ class EvalReport:
     detection: Optional[DetectionResult]
     map: Optional[Any]
     counts: dict[str, int]
+    baselines: Optional[BaselineReport] = None
 
     def to_dict(self) -> dict:
         def d(x):
@@ -113,7 +165,8 @@ class EvalReport:
         return _clean({"checkpoint": self.checkpoint, "step": self.step, "num_samples": self.num_samples,
                        "counts": self.counts, "planning": d(self.planning),
                        "occupancy": {"all": d(self.occupancy_all), "camera_mask": d(self.occupancy_camera)},
-                       "forecasting": d(self.forecasting), "detection": d(self.detection), "map": d(self.map)})
+                       "forecasting": d(self.forecasting), "detection": d(self.detection), "map": d(self.map),
+                       "baselines": d(self.baselines)})
 
 
 def _clean(x: Any) -> Any:
@@ -182,6 +235,9 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
     det_pts: dict[str, np.ndarray] = {}
     counts = dict.fromkeys(("planning", "collision", "occupancy", "camera_mask", "future_occupancy", "detection",
                             "map"), 0)
+    base = None
+    if cfg.baseline_data is not None:
+        base = _Baselines(fit_training_priors(open_shards(list(cfg.baseline_data.urls))), planning.bev)
     state: Optional[TemporalState] = None
     n = 0
     bar = tqdm(desc="eval", unit="sample", disable=not cfg.progress)
@@ -208,6 +264,8 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
                                                  planning.bev)
                 planning.add(out.waypoints[0].cpu().numpy(), packed.ego_future[0].numpy(),
                              packed.ego_future_mask[0].numpy(), obstacles)
+                if base is not None:
+                    base.add_plan(sample, obstacles)
             if sup.occupancy:
                 counts["occupancy"] += 1
                 pred = upsample_labels(out.occupancy[0].cpu().numpy(), label_grid.shape)
@@ -216,6 +274,11 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
                 if sup.mask_camera:
                     counts["camera_mask"] += 1
                     occ_cam.add(pred, gt, packed.mask_camera[0].numpy())
+                if base is not None:
+                    base.add_occupancy(gt, packed.mask_camera[0].numpy() if sup.mask_camera else None)
+            if sup.future_occupancy and base is not None:
+                base.add_forecast(packed.occ_semantics[0].numpy() if sup.occupancy else None,
+                                  packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
             if sup.future_occupancy and out.future_occupancy is not None:
                 counts["future_occupancy"] += 1
                 fut = upsample_labels(out.future_occupancy[0].cpu().numpy(), label_grid.shape)
@@ -253,7 +316,90 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
         occupancy_all=occ_all.result() if counts["occupancy"] else None,
         occupancy_camera=occ_cam.result() if counts["camera_mask"] else None,
         forecasting=forecast.result() if counts["future_occupancy"] else None,
-        detection=detection, map=map_acc.result() if counts["map"] else None, counts=counts)
+        detection=detection, map=map_acc.result() if counts["map"] else None, counts=counts,
+        baselines=base.result(cfg.baseline_data.description) if base is not None else None)
+
+
+class _Baselines:
+    """The baselines' accumulators over the evaluated samples (see :class:`BaselineReport`)."""
+
+    def __init__(self, priors: TrainingPriors, bev: BevGrid) -> None:
+        self.priors = priors
+        self.occ_all, self.occ_cam = OccupancyAccumulator(), OccupancyAccumulator()
+        self.n_occ = self.n_cam = self.n_plan = self.n_copy = 0
+        self.fc_prior, self.fc_copy = ForecastAccumulator(), ForecastAccumulator()
+        self.plan_mean, self.plan_cv = PlanningAccumulator(bev=bev), PlanningAccumulator(bev=bev)
+
+    def add_occupancy(self, gt: np.ndarray, mask: Optional[np.ndarray]) -> None:
+        prior = self.priors.occupancy
+        if prior is None:
+            return
+        _check_prior_shape(prior.labels, gt)
+        self.occ_all.add(prior.labels, gt)
+        self.n_occ += 1
+        if mask is not None:
+            self.occ_cam.add(prior.labels, gt, mask)
+            self.n_cam += 1
+
+    def add_forecast(self, present: Optional[np.ndarray], future: np.ndarray, valid: np.ndarray) -> None:
+        prior = self.priors.occupancy
+        if prior is not None:
+            _check_prior_shape(prior.labels, future[0])
+            self.fc_prior.add(np.broadcast_to(prior.labels, future.shape), future, valid)
+        if present is not None:
+            # Unknown-class voxels (255) are pasted as 0, which the metrics count as empty.
+            paste = np.where(present == OCC_UNKNOWN, OCC_NOISE, present)
+            self.fc_copy.add(np.broadcast_to(paste, future.shape), future, valid)
+            self.n_copy += 1
+
+    def add_plan(self, sample, obstacles: Optional[np.ndarray]) -> None:
+        ego = sample.ego
+        valid = ego.ego_future_valid.astype(bool)
+        self.n_plan += 1
+        if self.priors.planning is not None:
+            self.plan_mean.add(self.priors.planning.plan(int(ego.command)), ego.ego_future, valid, obstacles)
+        cv = constant_velocity_plan(sample.calib.ego_from_lidar[:2, 3], ego.ego_history,
+                                    ego.ego_history_valid.astype(bool), ego.ego_velocity, len(valid))
+        self.plan_cv.add(cv, ego.ego_future, valid, obstacles)
+
+    def result(self, source: str) -> BaselineReport:
+        p = self.priors
+        has_prior = p.occupancy is not None
+        return BaselineReport(
+            source=source, num_train_occupancy=p.occupancy.num_samples if has_prior else 0,
+            num_train_planning=int(p.planning.counts.sum()) if p.planning is not None else 0,
+            occupancy_prior_all=self.occ_all.result() if self.n_occ else None,
+            occupancy_prior_camera=self.occ_cam.result() if self.n_cam else None,
+            forecast_prior=self.fc_prior.result() if has_prior and any(self.fc_prior.counts.values()) else None,
+            forecast_copy_paste=self.fc_copy.result() if any(self.fc_copy.counts.values()) else None,
+            plan_command_mean=self.plan_mean.result() if self.n_plan and p.planning is not None else None,
+            plan_constant_velocity=self.plan_cv.result() if self.n_plan else None)
+
+
+def _check_prior_shape(prior: np.ndarray, gt: np.ndarray) -> None:
+    if prior.shape != gt.shape:
+        raise DataError(f"the training labels' grid {prior.shape} differs from the evaluated labels' {gt.shape}",
+                        kind="grid_mismatch")
+
+
+def training_split_source(data: DataSource, split: str = "train") -> Optional[DataSource]:
+    """The ``split`` shards of the manifest that describes ``data`` (its own manifest, or the one
+    beside its first shard), or None when there is no manifest or it has no such split."""
+    from model.loader import resolve_data_source
+    from shards.manifest import MANIFEST_JSON, ShardManifest
+
+    given = Path(data.description)
+    candidates = [given] if given.suffix == ".json" or given.is_dir() else []
+    if data.urls and "://" not in data.urls[0]:
+        candidates.append(Path(data.urls[0]).parent / MANIFEST_JSON)
+    for path in candidates:
+        file = path / MANIFEST_JSON if path.is_dir() else path
+        if not file.is_file():
+            continue
+        if split not in {s.name for s in ShardManifest.load(file).splits}:
+            return None
+        return resolve_data_source(None, str(file), split)
+    return None
 
 
 def _render(cfg: EvalConfig, sample, packed, out, grid, index: int) -> Path:
@@ -307,26 +453,74 @@ def _f(x: Optional[float], scale: float = 1.0, digits: int = 2) -> str:
     return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
 
 
+_BELOW = "  << not above the prior"
+
+
+def _plan_rows(p: PlanningResult, name: str, flag: str = "") -> list[str]:
+    lines = [f"  {name}{flag}"]
+    for label, table, scale in (("L2 (m) prefix_mean", p.l2_prefix_mean, 1.0),
+                                ("L2 (m) at_time", p.l2_at_time, 1.0),
+                                ("collision (%) prefix_mean", p.collision_prefix_mean, 100.0),
+                                ("collision (%) at_time", p.collision_at_time, 100.0)):
+        lines.append(f"    {label:<24}" + "".join(f"{_f(table[k], scale):>8}" for k in ("1s", "2s", "3s", "avg")))
+    return lines
+
+
+def _forecast_rows(fc: ForecastResult, name: str, flag: str = "") -> list[str]:
+    lines = [f"  {name}{flag}"]
+    for label, table in (("mIoU (%)", fc.miou), ("IoU (%)", fc.iou)):
+        lines.append(f"    {label:<24}" + "".join(f"{_f(table[k], 100.0):>8}" for k in ("1s", "2s", "3s", "mean")))
+    return lines
+
+
+def _not_above(model: Optional[float], prior: Optional[float], lower_is_better: bool = False) -> bool:
+    """True when both are finite and the model does not beat the prior."""
+    if model is None or prior is None or not (math.isfinite(model) and math.isfinite(prior)):
+        return False
+    return model >= prior if lower_is_better else model <= prior
+
+
 def format_table(report: EvalReport) -> str:
-    """A plain-text table of the headline numbers (percent for rates, IoUs and APs; metres for L2)."""
+    """A plain-text table of the headline numbers (percent for rates, IoUs and APs; metres for L2),
+    with the input-free baselines under each model row; a model row that does not beat its prior
+    (IoU or mIoU; forecast mean IoU or mIoU; plan L2 prefix_mean avg) is marked."""
+    b = report.baselines
     lines = [f"checkpoint {report.checkpoint} (step {report.step}), {report.num_samples} samples"]
+    if b is not None:
+        lines.append(f"baselines fitted on {b.num_train_occupancy} occupancy / {b.num_train_planning} planning "
+                     f"training samples ({b.source})")
     p = report.planning
     if p is not None:
         lines.append(f"{'planning':<28}{'1s':>8}{'2s':>8}{'3s':>8}{'avg':>8}")
-        for label, table, scale in (("L2 (m) prefix_mean", p.l2_prefix_mean, 1.0),
-                                    ("L2 (m) at_time", p.l2_at_time, 1.0),
-                                    ("collision (%) prefix_mean", p.collision_prefix_mean, 100.0),
-                                    ("collision (%) at_time", p.collision_at_time, 100.0)):
-            lines.append(f"  {label:<26}" + "".join(f"{_f(table[k], scale):>8}" for k in ("1s", "2s", "3s", "avg")))
-    for label, occ in (("occupancy (all voxels)", report.occupancy_all),
-                       ("occupancy (mask_camera)", report.occupancy_camera)):
+        mean = b.plan_command_mean if b is not None else None
+        below = mean is not None and _not_above(p.l2_prefix_mean["avg"], mean.l2_prefix_mean["avg"], True)
+        lines += _plan_rows(p, "model", _BELOW if below else "")
+        if mean is not None:
+            lines += _plan_rows(mean, "prior: per-command mean trajectory")
+        if b is not None and b.plan_constant_velocity is not None:
+            lines += _plan_rows(b.plan_constant_velocity, "constant velocity (uses ego state)")
+    for label, occ, prior in (("occupancy (all voxels)", report.occupancy_all,
+                               b.occupancy_prior_all if b is not None else None),
+                              ("occupancy (mask_camera)", report.occupancy_camera,
+                               b.occupancy_prior_camera if b is not None else None)):
         if occ is not None:
-            lines.append(f"{label:<28}mIoU {_f(occ.miou, 100.0)} %   IoU {_f(occ.iou, 100.0)} %")
+            below = prior is not None and (_not_above(occ.iou, prior.iou) or _not_above(occ.miou, prior.miou))
+            lines.append(f"{label:<28}mIoU {_f(occ.miou, 100.0):>6} %   IoU {_f(occ.iou, 100.0):>6} %"
+                         + (_BELOW if below else ""))
+            if prior is not None:
+                lines.append(f"  {'prior: per-voxel class':<26}mIoU {_f(prior.miou, 100.0):>6} %   "
+                             f"IoU {_f(prior.iou, 100.0):>6} %")
     fc = report.forecasting
     if fc is not None:
         lines.append(f"{'4D forecasting':<28}{'1s':>8}{'2s':>8}{'3s':>8}{'mean':>8}")
-        for label, table in (("mIoU (%)", fc.miou), ("IoU (%)", fc.iou)):
-            lines.append(f"  {label:<26}" + "".join(f"{_f(table[k], 100.0):>8}" for k in ("1s", "2s", "3s", "mean")))
+        prior = b.forecast_prior if b is not None else None
+        below = prior is not None and (_not_above(fc.iou["mean"], prior.iou["mean"])
+                                       or _not_above(fc.miou["mean"], prior.miou["mean"]))
+        lines += _forecast_rows(fc, "model", _BELOW if below else "")
+        if prior is not None:
+            lines += _forecast_rows(prior, "prior: per-voxel class")
+        if b is not None and b.forecast_copy_paste is not None:
+            lines += _forecast_rows(b.forecast_copy_paste, "Copy&Paste of the present labels (oracle)")
     d = report.detection
     if d is not None:
         lines.append(f"{'detection (' + d.gt_source + ' GT)':<28}mAP {_f(d.map, 100.0)} %   NDS {_f(d.nds, 100.0)} %")

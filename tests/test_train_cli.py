@@ -86,6 +86,8 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
             "--max-samples", str(EVAL_SAMPLES)]
     if with_dataroot:
         args += ["--dataroot", str(shard_dir.parent / "data"), "--render", "2"]
+    else:
+        args += ["--baseline-split", "all"]  # these shards have one split, "all"
     res = runner.invoke(eval_app, args)
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
@@ -105,6 +107,20 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
     assert set(doc["map"]["ap"]["divider"]) == {"0.5", "1.0", "1.5"}
     for line in ("L2 (m) prefix_mean", "collision (%) at_time", "occupancy (mask_camera)", "4D forecasting", "mAP"):
         assert line in res.output
+    base = doc["baselines"]
+    if with_dataroot:  # no "train" split: said so, and no baselines
+        assert base is None and "no 'train' split" in res.output
+    else:
+        n_occ = sum(f["occupancy"] for sp in manifest["splits"].values() for sh in sp["shards"]
+                    for f in (dict(zip(SUPERVISION_FLAGS, x["supervision"])) for x in sh["samples"]))
+        assert base["num_train_samples"]["occupancy"] == n_occ
+        assert 0 < base["occupancy"]["prior"]["all"]["iou"] <= 1
+        assert set(base["planning"]) == {"command_mean", "constant_velocity_uses_ego_state"}
+        assert base["planning"]["command_mean"]["l2"]["prefix_mean"]["1s"] >= 0
+        assert set(base["forecasting"]) == {"prior", "copy_paste_oracle"}
+        for line in ("prior: per-voxel class", "prior: per-command mean trajectory",
+                     "constant velocity (uses ego state)", "Copy&Paste of the present labels (oracle)"):
+            assert line in res.output
     pictures = sorted((tmp_path / "eval_pictures").glob("*.png")) if with_dataroot else []
     assert len(pictures) == (2 if with_dataroot else 0)
 

@@ -5,4 +5,6 @@
 - :mod:`model.metrics.forecasting`: 4D occupancy forecasting mIoU / IoU at 1 s, 2 s, 3 s.
 - :mod:`model.metrics.detection`: 3D detection mAP / NDS through the nuScenes devkit.
 - :mod:`model.metrics.map_ap`: vector-map AP at Chamfer thresholds (MapTR's protocol).
+- :mod:`model.metrics.baselines`: input-free baselines fitted on the training labels (per-voxel
+  prior, Copy & Paste, per-command mean plan, constant velocity).
 """
