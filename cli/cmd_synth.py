@@ -44,6 +44,8 @@ def synth(
     image_size: str = typer.Option("400x225", help="Camera image WIDTHxHEIGHT (intrinsics scale from 1600x900)."),
     no_lidarseg_scenes: str = typer.Option("", help="Scenes written without lidarseg: indices or names, comma-separated."),
     turn_scenes: Optional[str] = typer.Option(None, help="Scenes whose ego turns (default: every odd index)."),
+    val_scenes: Optional[int] = typer.Option(None, help="The last N scenes form the val split (default 1 when there "
+                                             "are several scenes)."),
     nuscenes_sized: bool = typer.Option(False, "--nuscenes-sized", help="Benchmark preset: one scene of 40 keyframes, "
                                         "9 sweeps between them, about 35k points a sweep, with a turn."),
     no_cameras: bool = typer.Option(False, "--no-cameras", help="Skip rendering the six camera images."),
@@ -70,6 +72,8 @@ def synth(
         changes["turn_scenes"] = None
     if base.val_scenes is not None and base.val_scenes >= n_scenes:
         changes["val_scenes"] = None
+    if val_scenes is not None:
+        changes["val_scenes"] = val_scenes
     try:
         config = dataclasses.replace(base, **changes)
     except ValueError as exc:

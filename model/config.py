@@ -178,6 +178,10 @@ class ModelConfig:
         init_scale: initial standard deviation (m).
         init_opacity: initial opacity.
         prune_ratio: fraction of Gaussians removed at inference, lowest semantic confidence first.
+        init_from_labels: a fresh training run starts the learnable initial Gaussians on the
+            training split's per-voxel label prior (:meth:`model.gaussianad.GaussianAD.init_anchors_from_prior`)
+            instead of the paper's uniform start; off in ``paper``, on in ``tiny``.
+        prior_opacity / prior_logit: opacity and class logit of the Gaussians placed on the prior.
     """
 
     image_size: tuple[int, int] = (896, 1600)
@@ -191,6 +195,9 @@ class ModelConfig:
     init_scale: float = 0.5
     init_opacity: float = 0.1
     prune_ratio: float = 0.0
+    init_from_labels: bool = False
+    prior_opacity: float = 0.9
+    prior_logit: float = 5.0
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     fpn: FPNConfig = field(default_factory=FPNConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -420,8 +427,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append("model.num_gaussians must be positive")
     if not 0 < m.scale_min <= m.init_scale <= m.scale_max:
         problems.append("model needs 0 < scale_min <= init_scale <= scale_max")
-    if not 0 < m.init_opacity < 1:
-        problems.append("model.init_opacity must lie in (0, 1)")
+    if not 0 < m.init_opacity < 1 or not 0 < m.prior_opacity < 1:
+        problems.append("model.init_opacity and model.prior_opacity must lie in (0, 1)")
     if not 0 <= m.prune_ratio < 1:
         problems.append("model.prune_ratio must lie in [0, 1)")
     if m.grid.range_min != m.label_grid.range_min or m.grid.range_max != m.label_grid.range_max:

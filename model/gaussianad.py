@@ -18,9 +18,11 @@ from __future__ import annotations
 import logging
 from dataclasses import replace
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from datatools.grid import GridSpec
 from model.batch import Batch
 from model.config import GaussianADConfig
 from model.detection import DetectionHead
@@ -29,7 +31,7 @@ from model.encoder import EncoderBlock
 from model.flow import FlowHead, future_representations
 from model.fpn import FPN
 from model.future import to_planned_frames
-from model.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet, uniform_unit_means
+from model.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet, anchors_from_prior, uniform_unit_means
 from model.losses import FutureReference, LossOutput, LossTerm, compute_losses
 from model.map_head import MapHead
 from model.motion import MotionHead
@@ -86,6 +88,45 @@ class GaussianAD(nn.Module):
         self.planning = PlanningHead(d, m.grid, h.future_steps, h.planning_layers, h.num_heads, drop,
                                      h.use_ego_history)
         self.flow = FlowHead(d, h.future_steps, h.flow_max_step)
+
+    @torch.no_grad()
+    def init_anchors_from_prior(self, labels: np.ndarray, label_grid: GridSpec) -> int:
+        """Start the learnable initial Gaussians on a per-voxel label prior (e.g. the training split's
+        most frequent class per voxel, :func:`model.metrics.baselines.fit_occupancy_prior`).
+
+        The paper's initialisation is uniform and learnable; this keeps it learnable and gives it
+        the input-free prior as its starting point, so training begins where the prior is and the
+        encoder learns what the cameras add. The first ``K`` Gaussians (K <= num_gaussians, see
+        :func:`model.gaussians.anchors_from_prior`) take the prior's cells: mean, axis-aligned
+        scale, opacity ``model.prior_opacity``, semantic logit ``model.prior_logit`` on their class;
+        the others keep the uniform initialisation.
+
+        Args:
+            labels: ``(X, Y, Z)`` ids on ``label_grid`` (1..16 drawn; 0, 17 and 255 not).
+            label_grid: the grid of ``labels``.
+        Returns:
+            K, the Gaussians placed on the prior.
+        """
+        m = self.cfg.model
+        a = anchors_from_prior(labels, label_grid, m.num_gaussians, m.scale_min, m.scale_max)
+        k = len(a.classes)
+        if k == 0:
+            return 0
+        lo, hi = np.asarray(m.grid.range_min), np.asarray(m.grid.range_max)
+        unit = np.clip((a.means - lo) / (hi - lo), 1e-3, 1 - 1e-3)
+        u_scale = np.clip((a.scales - m.scale_min) / (m.scale_max - m.scale_min), 1e-3, 1 - 1e-3)
+
+        def put(param: nn.Parameter, values: np.ndarray) -> None:
+            param[:k] = torch.as_tensor(values, dtype=param.dtype, device=param.device)
+
+        put(self.anchor_means, np.log(unit / (1 - unit)))
+        put(self.anchor_scales, np.log(u_scale / (1 - u_scale)))
+        put(self.anchor_rotations, np.tile([1.0, 0.0, 0.0, 0.0], (k, 1)))
+        put(self.anchor_opacities, np.full(k, np.log(m.prior_opacity / (1 - m.prior_opacity))))
+        logits = np.zeros((k, NUM_SEMANTIC_CLASSES))
+        logits[np.arange(k), a.classes - 1] = m.prior_logit
+        put(self.anchor_semantics, logits)
+        return k
 
     def initial_gaussians(self, batch_size: int) -> GaussianSet:
         """The learnable uniform initial Gaussians, expanded to ``batch_size``."""

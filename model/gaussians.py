@@ -17,9 +17,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from datatools.grid import GridSpec
 from model.quaternion import (
     matrix_to_quaternion,
     normalize_quaternion,
@@ -27,7 +29,7 @@ from model.quaternion import (
     quaternion_to_matrix,
 )
 
-__all__ = ["GaussianSet", "NUM_SEMANTIC_CLASSES", "uniform_unit_means"]
+__all__ = ["GaussianSet", "NUM_SEMANTIC_CLASSES", "uniform_unit_means", "PriorAnchors", "anchors_from_prior"]
 
 NUM_SEMANTIC_CLASSES = 16
 """Gaussian semantic channels: occupancy ids 1..16 (channel ``c`` is id ``c + 1``)."""
@@ -128,3 +130,68 @@ def uniform_unit_means(num: int, generator: torch.Generator | None = None) -> Te
     Kept off the faces so the logit parameterisation of the means stays finite.
     """
     return 0.01 + 0.98 * torch.rand(num, 3, generator=generator)
+
+
+@dataclass(frozen=True)
+class PriorAnchors:
+    """Initial Gaussians that draw a per-voxel label prior (see :func:`anchors_from_prior`).
+
+    Attributes:
+        means: ``(K, 3)`` float64 metres, the grid's frame.
+        scales: ``(K, 3)`` float64 standard deviations (m) along x, y, z (axis-aligned).
+        classes: ``(K,)`` int64 occupancy ids in 1..16.
+    """
+
+    means: np.ndarray
+    scales: np.ndarray
+    classes: np.ndarray
+
+
+def anchors_from_prior(labels: np.ndarray, grid: GridSpec, num: int, scale_min: float, scale_max: float,
+                       spread: float = 1.5) -> PriorAnchors:
+    """At most ``num`` axis-aligned Gaussians that cover the occupied voxels of a label prior.
+
+    The occupied voxels (ids 1..16) are binned into cubic cells, the cell edge the smallest (on a
+    1.1x ladder from the voxel size) that gives at most ``num`` non-empty cells; each cell becomes
+    one Gaussian at the centroid of its voxels, of their most frequent class, whose standard
+    deviation per axis is ``spread`` times that of its voxels (a voxel counting as a uniform cube),
+    clamped to ``[scale_min, scale_max]``: neighbouring Gaussians then overlap enough for the
+    density rule of :mod:`model.occupancy` to call the space between them occupied.
+
+    Args:
+        labels: ``(X, Y, Z)`` int ids on ``grid`` (0 and 17 are not drawn).
+        grid: the grid of ``labels``.
+        num: Gaussians available (>= 1).
+        scale_min, scale_max: the model's bounds on a standard deviation, metres.
+        spread: factor on the voxels' standard deviation.
+    Returns:
+        :class:`PriorAnchors` with ``K <= num`` (``K = 0`` when nothing is occupied).
+    """
+    labels = np.asarray(labels)
+    if labels.shape != tuple(grid.shape):
+        raise ValueError(f"prior of shape {labels.shape} is not on the grid {tuple(grid.shape)}")
+    occupied = (labels >= 1) & (labels <= NUM_SEMANTIC_CLASSES)
+    idx = np.argwhere(occupied)
+    if len(idx) == 0 or num < 1:
+        return PriorAnchors(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64))
+    voxel = np.asarray(grid.voxel_size, np.float64)
+    lo = np.asarray(grid.range_min, np.float64)
+    centres = lo + (idx + 0.5) * voxel
+    cls = labels[tuple(idx.T)].astype(np.int64)
+    edge = float(voxel.min())
+    while True:
+        cell = np.floor((centres - lo) / edge).astype(np.int64)
+        keys, inverse = np.unique(cell, axis=0, return_inverse=True)
+        if len(keys) <= num:
+            break
+        edge *= 1.1
+    inverse = inverse.reshape(-1)
+    k = len(keys)
+    count = np.bincount(inverse, minlength=k).astype(np.float64)
+    means = np.stack([np.bincount(inverse, centres[:, a], k) for a in range(3)], 1) / count[:, None]
+    second = np.stack([np.bincount(inverse, centres[:, a] ** 2, k) for a in range(3)], 1) / count[:, None]
+    var = np.maximum(second - means ** 2, 0.0) + voxel ** 2 / 12.0
+    scales = np.clip(spread * np.sqrt(var), scale_min, scale_max)
+    votes = np.zeros((k, NUM_SEMANTIC_CLASSES + 1), np.int64)
+    np.add.at(votes, (inverse, cls), 1)
+    return PriorAnchors(means, scales, votes.argmax(axis=1).astype(np.int64))

@@ -184,6 +184,21 @@ def _state_from(frames: list, device: torch.device) -> Optional[TemporalState]:
                                for f in frames))
 
 
+def _init_from_training_labels(model, run: TrainRun) -> int:
+    """``model.init_from_labels``: the initial Gaussians start on the per-voxel prior of the run's
+    training shards (every rank computes the same one). Returns the Gaussians placed."""
+    from model.metrics.baselines import fit_occupancy_prior
+    from shards.reader import open_shards
+
+    grids = (s.occupancy.semantics for s in open_shards(list(run.data.urls))
+             if s.supervision.occupancy and s.occupancy is not None)
+    prior = fit_occupancy_prior(grids)
+    if prior is None:
+        raise DataError("model.init_from_labels needs training samples with occupancy labels; none found",
+                        run.data.description, kind="missing_labels")
+    return model.init_anchors_from_prior(prior.labels, run.model.model.label_grid)
+
+
 def _check_resume(ck: Checkpoint, run: TrainRun) -> None:
     saved_model = ck.config.get("model")
     if saved_model is not None and config_from_dict(saved_model) != run.model:
@@ -272,6 +287,8 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     model = build_model(run.model).to(ctx.device)
+    if run.resume is None and run.model.model.init_from_labels:
+        _init_from_training_labels(model, run)
     optimizer = build_optimizer(model, cfg)
     use_scaler = ctx.device.type == "cuda" and cfg.amp == "fp16"
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)

@@ -179,6 +179,13 @@ def test_cli_writes_a_dataroot(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "2 scenes, 4 keyframes, 2 sweeps" in res.output
     assert len(list((out / "lidarseg" / VERSION).iterdir())) == 2 and not (out / "truth").exists()
+    assert json.loads((out / "synth_splits.json").read_text()) == {"train": ["synth-0000"], "val": ["synth-0001"]}
+    held = tmp_path / "held"
+    res = CliRunner().invoke(app, ["synth", "--out", str(held), "--scenes", "3", "--samples", "2",
+                                   "--sweeps-per-keyframe", "0", "--image-size", "48x27", "--no-truth",
+                                   "--no-cameras", "--val-scenes", "2"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((held / "synth_splits.json").read_text())["val"] == ["synth-0001", "synth-0002"]
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 1 and "not empty" in again.output
     bad = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "x"), "--image-size", "big"])

@@ -1,0 +1,73 @@
+"""The learnable initial Gaussians can start on a per-voxel label prior: they then draw it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from datatools.grid import GridSpec
+from model.config import build_config
+from model.evaluate import upsample_labels
+from model.gaussianad import build_model
+from model.gaussians import anchors_from_prior
+from model.metrics.occupancy import occupancy_metrics
+from model.occupancy import occupancy_classes, occupancy_log_probs
+from model.splat import splat_gaussians
+
+pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
+
+GRID = GridSpec((-20.0, -20.0, -4.0), (20.0, 20.0, 4.0), (1.0, 1.0, 1.0))
+
+
+def _prior() -> np.ndarray:
+    """A road layer (11), a kerb strip (13) and two cars (4) on GRID."""
+    labels = np.full(GRID.shape, 17, np.uint8)
+    labels[:, :, 3] = 11
+    labels[:, 30:, 3] = 13
+    labels[10:14, 5:7, 4:6] = 4
+    labels[25:30, 20:22, 4:6] = 4
+    return labels
+
+
+def test_anchors_cover_the_prior_with_its_classes_and_respect_the_budget():
+    labels = _prior()
+    a = anchors_from_prior(labels, GRID, 300, 0.25, 2.0)
+    assert 0 < len(a.classes) <= 300
+    assert set(a.classes.tolist()) == {4, 11, 13}
+    assert np.all((a.scales >= 0.25) & (a.scales <= 2.0))
+    # Every anchor lies among occupied voxels: its voxel, or a neighbour, is occupied.
+    idx = np.floor((a.means - np.asarray(GRID.range_min)) / 1.0).astype(int)
+    assert all((labels[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2, max(k - 1, 0):k + 2] != 17).any()
+               for i, j, k in idx)
+    # A road anchor is flat, like the road.
+    road = a.classes == 11
+    assert np.all(a.scales[road, 2] < a.scales[road, 0])
+    assert len(anchors_from_prior(np.full(GRID.shape, 17, np.uint8), GRID, 300, 0.25, 2.0).classes) == 0
+    with pytest.raises(ValueError, match="not on the grid"):
+        anchors_from_prior(labels[:-1], GRID, 300, 0.25, 2.0)
+
+
+def test_a_fresh_model_started_on_the_prior_draws_it():
+    overrides = {"model.label_grid.range_min": "-20,-20,-4", "model.label_grid.range_max": "20,20,4",
+                 "model.label_grid.voxel_size": "1,1,1", "model.grid.range_min": "-20,-20,-4",
+                 "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "1,1,1", "model.num_gaussians": "1200"}
+    cfg = build_config("tiny", overrides)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    labels = _prior()
+
+    def drawn() -> np.ndarray:
+        g = model.initial_gaussians(1)
+        s = cfg.model.splat
+        field = splat_gaussians(g, cfg.model.grid, s.cutoff_sigma, s.max_radius, s.chunk_pairs)
+        return upsample_labels(occupancy_classes(occupancy_log_probs(field, s.eps))[0].numpy(), GRID.shape)
+
+    with torch.no_grad():
+        before = occupancy_metrics(drawn(), labels)
+        placed = model.init_anchors_from_prior(labels, cfg.model.label_grid)
+        after = occupancy_metrics(drawn(), labels)
+    assert 0 < placed <= 1200
+    assert before.iou < 0.2                       # the uniform start draws (almost) nothing
+    assert after.iou > 0.8 and after.miou > 0.6   # the prior start draws the prior
+    assert all(p.requires_grad for p in (model.anchor_means, model.anchor_semantics))  # still learnable
