@@ -180,7 +180,8 @@ class ModelConfig:
         prune_ratio: fraction of Gaussians removed at inference, lowest semantic confidence first.
         init_from_labels: a fresh training run starts the learnable initial Gaussians on the
             training split's per-voxel label prior (:meth:`model.gaussianad.GaussianAD.init_anchors_from_prior`)
-            instead of the paper's uniform start; off in ``paper``, on in ``tiny``.
+            instead of the paper's uniform start, and the planner on the split's mean trajectory
+            (:meth:`~model.gaussianad.GaussianAD.init_plan_from_mean`); off in ``paper``, on in ``tiny``.
         prior_opacity / prior_logit: opacity and class logit of the Gaussians placed on the prior.
     """
 

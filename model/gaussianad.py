@@ -128,6 +128,26 @@ class GaussianAD(nn.Module):
         put(self.anchor_semantics, logits)
         return k
 
+    @torch.no_grad()
+    def init_plan_from_mean(self, mean_xy: np.ndarray) -> None:
+        """Start the planner's output on a mean trajectory (e.g. the training split's mean plan):
+        the bias of its last layer gets the mean per-step displacements and the weights of those
+        outputs start at zero (as the encoder's refinement layers do), so a fresh planner outputs
+        ``mean_xy`` for every input and training learns the differences from it.
+
+        Args:
+            mean_xy: ``(F, 2)`` waypoints ``(x, y)``, metres, ego frame (LiDAR origin positions).
+        """
+        steps = self.cfg.model.heads.future_steps
+        mean_xy = np.asarray(mean_xy, np.float64)
+        if mean_xy.shape != (steps, 2):
+            raise ValueError(f"mean plan must be ({steps}, 2), got {mean_xy.shape}")
+        step_xy = np.diff(mean_xy, axis=0, prepend=np.zeros((1, 2)))
+        last = self.planning.out[-1]
+        bias = last.bias.view(steps, 4)
+        bias[:, :2] = torch.as_tensor(step_xy, dtype=bias.dtype, device=bias.device)
+        last.weight.view(steps, 4, -1)[:, :2] = 0.0
+
     def initial_gaussians(self, batch_size: int) -> GaussianSet:
         """The learnable uniform initial Gaussians, expanded to ``batch_size``."""
         m = self.cfg.model

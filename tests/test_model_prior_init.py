@@ -71,3 +71,19 @@ def test_a_fresh_model_started_on_the_prior_draws_it():
     assert before.iou < 0.2                       # the uniform start draws (almost) nothing
     assert after.iou > 0.8 and after.miou > 0.6   # the prior start draws the prior
     assert all(p.requires_grad for p in (model.anchor_means, model.anchor_semantics))  # still learnable
+
+
+def test_a_fresh_planner_started_on_a_mean_plan_outputs_it():
+    from model.testing import make_synthetic_batch
+
+    cfg = build_config("tiny", {"model.num_gaussians": "256"})
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    mean = np.stack([0.94 + 3.0 * np.arange(1, 7), 0.1 * np.arange(1, 7) ** 2], 1)
+    model.init_plan_from_mean(mean)
+    batch = make_synthetic_batch(cfg, batch_size=1, seed=0)
+    with torch.no_grad():
+        plan = model(batch).waypoints[0, :, :2].numpy()
+    assert np.abs(plan - mean).max() < 1e-4
+    with pytest.raises(ValueError, match="mean plan"):
+        model.init_plan_from_mean(mean[:5])
