@@ -160,7 +160,7 @@ def main() -> None:
             for stage, cmd in stages:
                 _emit({**common, **_run(stage, cmd, log)})
         shutil.rmtree(run, ignore_errors=True)
-        every = min(steps[0], *(b - a for a, b in zip(steps, steps[1:]))) if len(steps) > 1 else steps[0]
+        every = math.gcd(*steps)
         train = [_tool("gaussianad-train"), "--manifest", str(shards), "--split", "train", "--config", args.config,
                  "--steps", str(steps[-1]), "--out", str(run), "--no-progress", f"train.seed={args.train_seed}",
                  f"train.checkpoint_every={every}", f"train.keep_checkpoints={steps[-1] // every + 1}",

@@ -281,10 +281,10 @@ def tiny_config() -> GaussianADConfig:
     occupancy on a 1 m grid (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame,
     future-scene loss at the 1 s / 2 s / 3 s steps.
     """
-    grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
+    grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 0.5))
     model = ModelConfig(
         image_size=(96, 160), grid=grid, num_gaussians=3072, embed_dim=64,
-        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1,
+        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1, init_from_labels=True,
         backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
                                 out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),
         fpn=FPNConfig(channels=64, num_levels=3),
@@ -293,7 +293,7 @@ def tiny_config() -> GaussianADConfig:
         temporal=TemporalConfig(history_frames=1, after_block=0, voxel_size=2.0),
         splat=SplatConfig(cutoff_sigma=3.0, max_radius=3, chunk_pairs=250_000),
         heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
-                          num_heads=4, num_modes=3, planning_layers=1),
+                          num_heads=4, num_modes=3, planning_layers=1, use_ego_history=True),
     )
     return _validated(GaussianADConfig(name="tiny", model=model, loss=LossConfig(future_loss_steps=(2, 4, 6))))
 

@@ -186,18 +186,18 @@ def _state_from(frames: list, device: torch.device) -> Optional[TemporalState]:
 
 def _init_from_training_labels(model, run: TrainRun) -> int:
     """``model.init_from_labels``: the initial Gaussians start on the per-voxel prior of the run's
-    training shards and the planner on their mean trajectory (every rank computes the same ones).
-    Returns the Gaussians placed."""
+    training shards and the planner on their mean trajectory (every rank computes the same ones;
+    without occupancy or planning labels that part keeps the default start). Returns the Gaussians
+    placed."""
     from model.metrics.baselines import fit_training_priors
     from shards.reader import open_shards
 
     priors = fit_training_priors(open_shards(list(run.data.urls)))
-    if priors.occupancy is None:
-        raise DataError("model.init_from_labels needs training samples with occupancy labels; none found",
-                        run.data.description, kind="missing_labels")
     if priors.planning is not None:
         counts = priors.planning.counts.astype(np.float64)
         model.init_plan_from_mean((priors.planning.means * counts[:, None, None]).sum(0) / counts.sum())
+    if priors.occupancy is None:
+        return 0
     return model.init_anchors_from_prior(priors.occupancy.labels, run.model.model.label_grid)
 
 

@@ -29,7 +29,10 @@ def test_tiny_preset_is_small_and_tiles_the_label_grid():
     m = tiny_config().model
     assert m.num_gaussians <= 8192 and m.backbone.depth == 18
     assert m.label_grid == DEFAULT_GRID
-    assert [a // b for a, b in zip(m.label_grid.shape, m.grid.shape)] == [2, 2, 2]
+    # 1 m in x and y, the label's 0.5 m in z: a thin road layer pooled 2x in z would be drawn twice
+    # as thick, and the per-voxel prior pooled that way loses a third of its IoU.
+    assert [a // b for a, b in zip(m.label_grid.shape, m.grid.shape)] == [2, 2, 1]
+    assert m.init_from_labels and not paper_config().model.init_from_labels
     assert set(preset_names()) == {"tiny", "paper"}
 
 

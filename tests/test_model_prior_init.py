@@ -87,3 +87,31 @@ def test_a_fresh_planner_started_on_a_mean_plan_outputs_it():
     assert np.abs(plan - mean).max() < 1e-4
     with pytest.raises(ValueError, match="mean plan"):
         model.init_plan_from_mean(mean[:5])
+
+
+@pytest.mark.slow
+def test_a_fresh_training_run_starts_on_the_training_splits_priors(tmp_path):
+    import train_data
+
+    from model.loader import resolve_data_source
+    from model.metrics.baselines import fit_training_priors
+    from model.train import TrainRun, _init_from_training_labels
+    from model.train_config import TrainConfig
+    from shards.reader import open_shards
+
+    shards = train_data.build_shards(tmp_path / "b", scenes=2, samples=4, flags_of=lambda i: train_data.ALL)
+    cfg = build_config("tiny", train_data.MICRO_OVERRIDES)
+    assert cfg.model.init_from_labels                  # tiny's default
+    run = TrainRun(tmp_path / "run", cfg, TrainConfig(steps=1), resolve_data_source(None, str(shards)))
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    placed = _init_from_training_labels(model, run)
+    priors = fit_training_priors(open_shards(shards))
+    expected = anchors_from_prior(priors.occupancy.labels, cfg.model.label_grid, cfg.model.num_gaussians,
+                                  cfg.model.scale_min, cfg.model.scale_max)
+    assert placed == len(expected.classes) > 0
+    assert torch.sigmoid(model.anchor_opacities[:placed]).detach().numpy() == pytest.approx(cfg.model.prior_opacity)
+    assert (model.anchor_semantics[:placed].argmax(-1).detach().numpy() + 1).tolist() == expected.classes.tolist()
+    first = model.planning.out[-1].bias.view(cfg.model.heads.future_steps, 4)[0, :2].detach().numpy()
+    counts = priors.planning.counts
+    assert first == pytest.approx((priors.planning.means[:, 0] * counts[:, None]).sum(0) / counts.sum(), abs=1e-5)
