@@ -29,7 +29,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job end to end on the embedded synthetic world; every step is a user-facing command.
-DEMO_STEPS ?= 60
+# 200 tiny steps take about 6 minutes on 2 idle cores; the evaluation prints the input-free
+# baselines (fitted on the train split) under the model's rows.
+DEMO_STEPS ?= 200
 DATA := $(VENV)/bin/gaussianad-data
 demo: $(STAMP)
 	rm -rf $(DEMO_DIR)
@@ -45,7 +47,7 @@ demo: $(STAMP)
 	$(DATA) inspect $(DEMO_DIR)/shards
 	@echo "== 4/7 train the tiny GaussianAD model ($(DEMO_STEPS) steps)"
 	$(VENV)/bin/gaussianad-train --manifest $(DEMO_DIR)/shards --split train --config tiny --steps $(DEMO_STEPS) --out $(DEMO_DIR)/run
-	@echo "== 5/7 evaluate on the val split"
+	@echo "== 5/7 evaluate on the val split, beside the baselines fitted on the train split"
 	$(VENV)/bin/gaussianad-eval --checkpoint $(DEMO_DIR)/run/checkpoints/last.pt --manifest $(DEMO_DIR)/shards --split val --dataroot $(DEMO_DIR)/dataroot --out $(DEMO_DIR)/metrics.json --render 2
 	@echo "== 6/7 pictures of one labelled sample"
 	$(DATA) show --shards $(DEMO_DIR)/shards --index 3 --out $(DEMO_DIR)/pictures

@@ -278,8 +278,11 @@ def tiny_config() -> GaussianADConfig:
     """A CPU-sized model for tests and the demo.
 
     3,072 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
-    occupancy on a 1 m grid (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame,
-    future-scene loss at the 1 s / 2 s / 3 s steps.
+    occupancy on a 1 m x 1 m x 0.5 m grid (100x100x16) pooled 2x2x1 from the 0.5 m label grid (the
+    road is one 0.5 m layer: a 1 m layer would draw it twice as thick), one history frame,
+    future-scene loss at the 1 s / 2 s / 3 s steps. Beyond the paper: the initial Gaussians and the
+    planner start from the training labels' priors (``init_from_labels``) and the planner reads the
+    ego history (``use_ego_history``), which a single frame cannot show.
     """
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 0.5))
     model = ModelConfig(
@@ -295,7 +298,11 @@ def tiny_config() -> GaussianADConfig:
         heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
                           num_heads=4, num_modes=3, planning_layers=1, use_ego_history=True),
     )
-    return _validated(GaussianADConfig(name="tiny", model=model, loss=LossConfig(future_loss_steps=(2, 4, 6))))
+    # Occupancy losses over every voxel, as the headline metric counts them: trained only inside
+    # mask_camera, the refinement drifts unsupervised outside it, where the prior start is all there is
+    # to know (IoU over all voxels fell from 39.0 % to 31.5 % in 50 steps while inside the mask it rose).
+    loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False)
+    return _validated(GaussianADConfig(name="tiny", model=model, loss=loss))
 
 
 _PRESETS: dict[str, Callable[[], GaussianADConfig]] = {"tiny": tiny_config, "paper": paper_config}
