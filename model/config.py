@@ -191,6 +191,11 @@ class ModelConfig:
         init_scale: initial standard deviation (m).
         init_opacity: initial opacity.
         prune_ratio: fraction of Gaussians removed at inference, lowest semantic confidence first.
+        init_from_labels: a fresh training run starts the learnable initial Gaussians on the
+            training split's per-voxel label prior (:meth:`model.gaussianad.GaussianAD.init_anchors_from_prior`)
+            instead of the paper's uniform start, and the planner on the split's mean trajectory
+            (:meth:`~model.gaussianad.GaussianAD.init_plan_from_mean`); off in ``paper``, on in ``tiny``.
+        prior_opacity / prior_logit: opacity and class logit of the Gaussians placed on the prior.
     """
 
     image_size: tuple[int, int] = (896, 1600)
@@ -204,6 +209,9 @@ class ModelConfig:
     init_scale: float = 0.5
     init_opacity: float = 0.1
     prune_ratio: float = 0.0
+    init_from_labels: bool = False
+    prior_opacity: float = 0.9
+    prior_logit: float = 5.0
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     fpn: FPNConfig = field(default_factory=FPNConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -290,13 +298,16 @@ def tiny_config() -> GaussianADConfig:
     """A CPU-sized model for tests and the demo.
 
     3,072 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
-    occupancy on a 1 m grid (100x100x8) pooled 2x2x2 from the 0.5 m label grid, one history frame,
-    future-scene loss at the 1 s / 2 s / 3 s steps.
+    occupancy on a 1 m x 1 m x 0.5 m grid (100x100x16) pooled 2x2x1 from the 0.5 m label grid (the
+    road is one 0.5 m layer: a 1 m layer would draw it twice as thick), one history frame,
+    future-scene loss at the 1 s / 2 s / 3 s steps. Beyond the paper: the initial Gaussians and the
+    planner start from the training labels' priors (``init_from_labels``) and the planner reads the
+    ego history (``use_ego_history``), which a single frame cannot show.
     """
-    grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
+    grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 0.5))
     model = ModelConfig(
         image_size=(96, 160), grid=grid, num_gaussians=3072, embed_dim=64,
-        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1,
+        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1, init_from_labels=True,
         backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
                                 out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),
         fpn=FPNConfig(channels=64, num_levels=3),
@@ -305,9 +316,13 @@ def tiny_config() -> GaussianADConfig:
         temporal=TemporalConfig(history_frames=1, after_block=0, voxel_size=2.0),
         splat=SplatConfig(cutoff_sigma=3.0, max_radius=3, chunk_pairs=250_000),
         heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
-                          num_heads=4, num_modes=3, planning_layers=1),
+                          num_heads=4, num_modes=3, planning_layers=1, use_ego_history=True),
     )
-    return _validated(GaussianADConfig(name="tiny", model=model, loss=LossConfig(future_loss_steps=(2, 4, 6))))
+    # Occupancy losses over every voxel, as the headline metric counts them: trained only inside
+    # mask_camera, the refinement drifts unsupervised outside it, where the prior start is all there is
+    # to know (IoU over all voxels fell from 39.0 % to 31.5 % in 50 steps while inside the mask it rose).
+    loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False)
+    return _validated(GaussianADConfig(name="tiny", model=model, loss=loss))
 
 
 _PRESETS: dict[str, Callable[[], GaussianADConfig]] = {"tiny": tiny_config, "paper": paper_config}
@@ -442,8 +457,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append("model.num_gaussians must be positive")
     if not 0 < m.scale_min <= m.init_scale <= m.scale_max:
         problems.append("model needs 0 < scale_min <= init_scale <= scale_max")
-    if not 0 < m.init_opacity < 1:
-        problems.append("model.init_opacity must lie in (0, 1)")
+    if not 0 < m.init_opacity < 1 or not 0 < m.prior_opacity < 1:
+        problems.append("model.init_opacity and model.prior_opacity must lie in (0, 1)")
     if not 0 <= m.prune_ratio < 1:
         problems.append("model.prune_ratio must lie in [0, 1)")
     if m.grid.range_min != m.label_grid.range_min or m.grid.range_max != m.label_grid.range_max:

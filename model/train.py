@@ -68,7 +68,7 @@ from model.distributed import (
 )
 from model.gaussianad import build_model, compute_losses
 from model.loader import DataSource, StreamConfig, build_loader
-from model.schedule import CosineSchedule
+from model.schedule import CosineSchedule, bounded_warmup
 from model.temporal import TemporalFrame, TemporalState
 from model.train_config import TrainConfig, train_config_from_dict
 from model.weights import random_frozen_backbone
@@ -188,7 +188,8 @@ def stream_config(run: TrainRun, rank: int, world_size: int, step: int, micro_ba
 
 
 def _schedule(cfg: TrainConfig) -> CosineSchedule:
-    return CosineSchedule(cfg.steps, min(cfg.warmup_steps, cfg.steps), cfg.warmup_start, cfg.min_lr_ratio)
+    return CosineSchedule(cfg.steps, bounded_warmup(cfg.steps, cfg.warmup_steps, cfg.warmup_max_fraction),
+                          cfg.warmup_start, cfg.min_lr_ratio)
 
 
 def _autocast(ctx: DistContext, cfg: TrainConfig):
@@ -225,6 +226,23 @@ def _class_weighted(run: TrainRun, ck: Optional[Checkpoint], ctx: DistContext) -
     local = occupancy_label_counts(mine, cfg.loss.use_camera_mask) if mine else (0,) * 17
     counts = all_reduce_sum(torch.tensor(local, dtype=torch.float64, device=ctx.device)).cpu()
     return with_class_weights_from_counts(cfg, [int(c) for c in counts.tolist()], run.data.description)
+
+
+def _init_from_training_labels(model, run: TrainRun) -> int:
+    """``model.init_from_labels``: the initial Gaussians start on the per-voxel prior of the run's
+    training shards and the planner on their mean trajectory (every rank computes the same ones;
+    without occupancy or planning labels that part keeps the default start). Returns the Gaussians
+    placed."""
+    from model.metrics.baselines import fit_training_priors
+    from shards.reader import open_shards
+
+    priors = fit_training_priors(open_shards(list(run.data.urls)))
+    if priors.planning is not None:
+        counts = priors.planning.counts.astype(np.float64)
+        model.init_plan_from_mean((priors.planning.means * counts[:, None, None]).sum(0) / counts.sum())
+    if priors.occupancy is None:
+        return 0
+    return model.init_anchors_from_prior(priors.occupancy.labels, run.model.model.label_grid)
 
 
 def _check_resume(ck: Checkpoint, run: TrainRun) -> None:
@@ -317,6 +335,8 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     model = build_model(run.model).to(ctx.device)
+    if run.resume is None and run.model.model.init_from_labels:
+        _init_from_training_labels(model, run)
     optimizer = build_optimizer(model, cfg)
     use_scaler = ctx.device.type == "cuda" and cfg.amp == "fp16"
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
