@@ -155,6 +155,8 @@ class HeadsConfig:
             False predicts the flow from the Gaussians alone.
         plan_from_future: the planner reads the flowed Gaussians ``r^{T+1..T+F}`` and refines its
             waypoints from them (the paper's Eq. 8 / Fig. 2); False keeps the first-pass plan.
+        plan_velocity_base: the planner predicts its deviation from the constant-velocity
+            extrapolation of the ego history (needs ``use_ego_history``; not in the paper).
     """
 
     neck_voxel_size: float = 0.5
@@ -172,6 +174,7 @@ class HeadsConfig:
     flow_max_step: float = 10.0
     flow_from_plan: bool = True
     plan_from_future: bool = True
+    plan_velocity_base: bool = False
 
 
 @dataclass(frozen=True)
@@ -316,7 +319,8 @@ def tiny_config() -> GaussianADConfig:
         temporal=TemporalConfig(history_frames=1, after_block=0, voxel_size=2.0),
         splat=SplatConfig(cutoff_sigma=3.0, max_radius=3, chunk_pairs=250_000),
         heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
-                          num_heads=4, num_modes=3, planning_layers=1, use_ego_history=True),
+                          num_heads=4, num_modes=3, planning_layers=1, use_ego_history=True,
+                          plan_velocity_base=True),
     )
     # Occupancy losses over every voxel, as the headline metric counts them: trained only inside
     # mask_camera, the refinement drifts unsupervised outside it, where the prior start is all there is
@@ -481,6 +485,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append(f"model.heads.map_range must be (xmin, ymin, xmax, ymax), got {h.map_range}")
     if min(h.num_agent_queries, h.num_map_queries, h.num_modes, h.future_steps, h.map_points) < 1:
         problems.append("model.heads query, mode, step and point counts must be positive")
+    if h.plan_velocity_base and not h.use_ego_history:
+        problems.append("model.heads.plan_velocity_base needs model.heads.use_ego_history")
     if any(k < 1 or k > h.future_steps for k in cfg.loss.future_loss_steps):
         problems.append(f"loss.future_loss_steps must lie in 1..{h.future_steps}, got {cfg.loss.future_loss_steps}")
     weights = cfg.loss.occ_class_weights

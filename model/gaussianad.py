@@ -88,7 +88,7 @@ class GaussianAD(nn.Module):
                                 h.num_heads, drop)
         self.motion = MotionHead(d, m.grid, h.num_modes, h.future_steps, h.num_heads, drop)
         self.planning = PlanningHead(d, m.grid, h.future_steps, h.planning_layers, h.num_heads, drop,
-                                     h.use_ego_history, h.flow_max_step)
+                                     h.use_ego_history, h.flow_max_step, h.plan_velocity_base)
         self.flow = FlowHead(d, h.future_steps, h.flow_max_step)
 
     @torch.no_grad()
@@ -135,7 +135,9 @@ class GaussianAD(nn.Module):
         """Start the planner's output on a mean trajectory (e.g. the training split's mean plan):
         the bias of its last layer gets the mean per-step displacements and the weights of those
         outputs start at zero (as the encoder's refinement layers do), so a fresh planner outputs
-        ``mean_xy`` for every input and training learns the differences from it.
+        ``mean_xy`` for every input and training learns the differences from it. With
+        ``plan_velocity_base`` the displacements are deviations from keeping the current velocity, so
+        they start at zero instead: a fresh planner then drives the constant-velocity baseline.
 
         Args:
             mean_xy: ``(F, 2)`` waypoints ``(x, y)``, metres, ego frame (LiDAR origin positions).
@@ -145,6 +147,8 @@ class GaussianAD(nn.Module):
         if mean_xy.shape != (steps, 2):
             raise ValueError(f"mean plan must be ({steps}, 2), got {mean_xy.shape}")
         step_xy = np.diff(mean_xy, axis=0, prepend=np.zeros((1, 2)))
+        if self.planning.velocity_base:
+            step_xy = np.zeros_like(step_xy)
         last = self.planning.out[-1]
         bias = last.bias.view(steps, 4)
         bias[:, :2] = torch.as_tensor(step_xy, dtype=bias.dtype, device=bias.device)
@@ -208,7 +212,7 @@ class GaussianAD(nn.Module):
         map_out = self.map_head(tokens)
         motion = self.motion(det, map_out)
         plan = self.planning(gs, motion.tokens, map_out.features, batch.command, batch.ego_history,
-                             batch.ego_history_mask)
+                             batch.ego_history_mask, batch.ego_from_lidar[:, :2, 3])
         h = m.heads
         ego, first_plan = (plan.feature, plan.waypoints) if h.flow_from_plan else (None, None)
         flow = self.flow(gs, self.embed(gs), ego, first_plan)

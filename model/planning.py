@@ -17,6 +17,11 @@ yaw comes from a predicted ``(sin, cos)`` per step. The future memory holds one 
 its feature plus an MLP of its ``F`` displacements (metres / ``flow_max_step``, zero for the static
 Gaussians the flow does not move), at the position embedding of its current mean. The refinement's
 last layer starts near zero, so a fresh model's refined plan equals the first one.
+
+With ``velocity_base`` (it needs the ego history) the decoded displacements are added to the
+constant-velocity extrapolation of the LiDAR origin's last 0.5 s (standing still where that history
+step is missing): the network then predicts how the ego will deviate from keeping its speed, instead of
+building every metre of the plan out of output weights that AdamW moves by about ``lr`` per step.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from model.decoder import QueryDecoderLayer
 from model.embedding import PointEmbed
 from model.gaussians import GaussianSet
 
-__all__ = ["PlanOutput", "PlanningHead", "NUM_COMMANDS"]
+__all__ = ["PlanOutput", "PlanningHead", "NUM_COMMANDS", "velocity_base"]
 
 NUM_COMMANDS = 3
 
@@ -45,17 +50,39 @@ class PlanOutput:
             positions of the LiDAR origin and the ego's heading change at 0.5 s steps.
         feature: ``(B, D)`` the ego token.
         raw: ``(B, F, 4)`` float32 per-step ``(dx, dy, sin, cos - 1)`` the waypoints decode from.
+        base: ``(B, F, 2)`` float32 metres, ego frame, the positions the raw displacements are added to
+            (the constant-velocity extrapolation with ``velocity_base``, else zeros).
     """
 
     waypoints: Tensor
     feature: Tensor
     raw: Tensor
+    base: Tensor
 
 
-def _decode(raw: Tensor) -> Tensor:
-    xy = raw[..., :2].cumsum(dim=1)
+def _decode(raw: Tensor, base: Tensor) -> Tensor:
+    xy = base + raw[..., :2].cumsum(dim=1)
     yaw = torch.atan2(raw[..., 2], raw[..., 3] + 1.0)   # +1: a fresh head points straight ahead
     return torch.cat([xy, yaw[..., None]], dim=-1)
+
+
+def velocity_base(lidar_xy: Tensor, history: Tensor, history_mask: Tensor, steps: int) -> Tensor:
+    """Constant-velocity displacements of the LiDAR origin from its last history step.
+
+    Args:
+        lidar_xy: ``(B, 2)`` the LiDAR origin now, ego frame, metres (``ego_from_lidar[:, :2, 3]``).
+        history: ``(B, H, 2+)`` past LiDAR positions, oldest first, ego frame; the last is 0.5 s ago.
+        history_mask: ``(B, H)`` bool.
+        steps: future waypoints ``F``.
+    Returns:
+        ``(B, F, 2)`` float32 ``lidar_xy + k · (lidar_xy - history[:, -1])`` for ``k = 1..F`` (the
+        constant-velocity baseline's waypoints); where the last history step is missing, ``lidar_xy``
+        (standing still: the network's displacements then carry the whole plan).
+    """
+    now = lidar_xy.float()
+    step = (now - history[:, -1, :2].float()) * history_mask[:, -1, None].float()
+    k = torch.arange(1, steps + 1, device=step.device, dtype=step.dtype)
+    return now[:, None, :] + k[None, :, None] * step[:, None, :]
 
 
 class PlanningHead(nn.Module):
@@ -63,9 +90,12 @@ class PlanningHead(nn.Module):
     refines it from the flowed Gaussians."""
 
     def __init__(self, dim: int, grid: GridSpec, future_steps: int, num_layers: int, heads: int, dropout: float,
-                 use_ego_history: bool, flow_max_step: float = 10.0) -> None:
+                 use_ego_history: bool, flow_max_step: float = 10.0, velocity_base: bool = False) -> None:
         super().__init__()
+        if velocity_base and not use_ego_history:
+            raise ValueError("the planner's velocity base needs the ego history (use_ego_history)")
         self.future_steps = future_steps
+        self.velocity_base = velocity_base
         self.flow_scale = flow_max_step
         self.ego_query = nn.Parameter(torch.zeros(1, 1, dim))
         self.command_embed = nn.Embedding(NUM_COMMANDS, dim)
@@ -84,7 +114,9 @@ class PlanningHead(nn.Module):
         nn.init.normal_(self.future_out[-1].weight, std=1e-3)
 
     def forward(self, gs: GaussianSet, motion_tokens: Tensor, map_tokens: Tensor, command: Tensor,
-                ego_history: Tensor | None = None, ego_history_mask: Tensor | None = None) -> PlanOutput:
+                ego_history: Tensor | None = None, ego_history_mask: Tensor | None = None,
+                lidar_xy: Tensor | None = None) -> PlanOutput:
+        """``lidar_xy`` ``(B, 2)`` (the LiDAR origin in the ego frame, m) is needed with ``velocity_base``."""
         b = gs.means.shape[0]
         q = self.ego_query.expand(b, -1, -1) + self.command_embed(command.clamp(0, NUM_COMMANDS - 1))[:, None]
         if self.history is not None and ego_history is not None:
@@ -101,7 +133,11 @@ class PlanningHead(nn.Module):
         for layer in self.layers:
             q = layer(q, zero_pos, memory, pos)
         raw = self.out(q[:, 0]).float().reshape(b, self.future_steps, 4)     # waypoints: float32 under autocast
-        return PlanOutput(_decode(raw), q[:, 0], raw)
+        if self.velocity_base and ego_history is not None and ego_history_mask is not None and lidar_xy is not None:
+            base = velocity_base(lidar_xy, ego_history, ego_history_mask, self.future_steps)
+        else:
+            base = raw.new_zeros(b, self.future_steps, 2)
+        return PlanOutput(_decode(raw, base), q[:, 0], raw, base)
 
     def read_future(self, plan: PlanOutput, gs: GaussianSet, displacements: Tensor) -> PlanOutput:
         """Refine ``plan`` from the flowed Gaussians.
@@ -121,4 +157,4 @@ class PlanningHead(nn.Module):
         q = plan.feature[:, None]
         q = self.future_layer(q, torch.zeros_like(q), memory, pos)
         raw = plan.raw + self.future_out(q[:, 0]).float().reshape(b, self.future_steps, 4)
-        return PlanOutput(_decode(raw), q[:, 0], raw)
+        return PlanOutput(_decode(raw, plan.base), q[:, 0], raw, plan.base)
