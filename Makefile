@@ -29,9 +29,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job end to end on the embedded synthetic world; every step is a user-facing command.
-# 200 tiny steps take about 6 minutes on 2 idle cores; the evaluation prints the input-free
-# baselines (fitted on the train split) under the model's rows.
-DEMO_STEPS ?= 200
+# tiny starts on the training labels' prior and was above it in occupancy IoU after 50-100 steps
+# on the learning benchmark (README); the evaluation prints the input-free baselines (fitted on the
+# train split) under the model's rows.
+DEMO_STEPS ?= 150
 DATA := $(VENV)/bin/gaussianad-data
 demo: $(STAMP)
 	rm -rf $(DEMO_DIR)
