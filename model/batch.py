@@ -24,7 +24,8 @@ Fields (dtype, shape):
 - ``map_polylines`` float32 ``(B, Mmax, 20, 2)``; ``map_labels`` int64 ``(B, Mmax)`` (-1 pad);
   ``map_mask`` bool ``(B, Mmax)``.
 - ``ego_future`` float32 ``(B, 6, 3)`` ``[x, y, yaw]``; ``ego_future_mask`` bool ``(B, 6)``;
-  ``ego_history`` float32 ``(B, 4, 3)``; ``ego_history_mask`` bool ``(B, 4)``.
+  ``ego_history`` float32 ``(B, 4, 3)``; ``ego_history_mask`` bool ``(B, 4)``; ``ego_velocity`` float32
+  ``(B, 2)`` m/s, ego frame (0 where unknown).
 - ``command`` int64 ``(B,)``: 0 right, 1 left, 2 straight.
 - ``supervision``: :class:`Supervision`, one bool ``(B,)`` per flag of
   ``datatools.supervision.SUPERVISION_FLAGS``.
@@ -97,7 +98,7 @@ TENSOR_FIELDS: tuple[str, ...] = (
     "occ_semantics", "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego",
     "gt_boxes", "gt_velocity", "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask",
     "map_polylines", "map_labels", "map_mask", "ego_future", "ego_future_mask", "ego_history",
-    "ego_history_mask", "command",
+    "ego_history_mask", "ego_velocity", "command",
 )
 """The tensor fields of :class:`Batch`, in declaration order."""
 
@@ -132,6 +133,7 @@ class Batch:
     ego_future_mask: Tensor
     ego_history: Tensor
     ego_history_mask: Tensor
+    ego_velocity: Tensor
     command: Tensor
     supervision: Supervision
     tokens: list[str]
@@ -190,7 +192,8 @@ class Batch:
             "map_polylines": ((b, mmax, map_points, 2), torch.float32), "map_labels": ((b, mmax), torch.int64),
             "map_mask": ((b, mmax), torch.bool), "ego_future": ((b, 6, 3), torch.float32),
             "ego_future_mask": ((b, 6), torch.bool), "ego_history": ((b, 4, 3), torch.float32),
-            "ego_history_mask": ((b, 4), torch.bool), "command": ((b,), torch.int64),
+            "ego_history_mask": ((b, 4), torch.bool), "ego_velocity": ((b, 2), torch.float32),
+            "command": ((b,), torch.int64),
         }
         if self.images.dtype != torch.float32:
             self._fail(f"images must be float32, got {self.images.dtype}")

@@ -212,7 +212,7 @@ class GaussianAD(nn.Module):
         map_out = self.map_head(tokens)
         motion = self.motion(det, map_out)
         plan = self.planning(gs, motion.tokens, map_out.features, batch.command, batch.ego_history,
-                             batch.ego_history_mask, batch.ego_from_lidar[:, :2, 3])
+                             batch.ego_history_mask, batch.ego_from_lidar[:, :2, 3], batch.ego_velocity)
         h = m.heads
         ego, first_plan = (plan.feature, plan.waypoints) if h.flow_from_plan else (None, None)
         flow = self.flow(gs, self.embed(gs), ego, first_plan)

@@ -60,7 +60,8 @@ _PACKED_TENSORS = (
     "occ_semantics",
     "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego", "gt_boxes", "gt_velocity",
     "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask", "map_polylines", "map_labels", "map_mask",
-    "ego_future", "ego_future_mask", "ego_history", "ego_history_mask", "command")
+    "ego_future", "ego_future_mask", "ego_history", "ego_history_mask", "ego_velocity",
+    "command")
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,7 @@ class PackedBatch:
     ego_future_mask: torch.Tensor
     ego_history: torch.Tensor
     ego_history_mask: torch.Tensor
+    ego_velocity: torch.Tensor
     command: torch.Tensor
     supervision: Supervision
     tokens: list[str]
@@ -214,7 +216,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
         "map_polylines": np.zeros((b, mmax, _MAP_POINTS, 2), np.float32), "map_labels": np.full((b, mmax), -1, np.int64),
         "ego_future": np.zeros((b, 6, 3), np.float32), "ego_future_mask": np.zeros((b, 6), bool),
         "ego_history": np.zeros((b, _HISTORY, 3), np.float32), "ego_history_mask": np.zeros((b, _HISTORY), bool),
-        "command": np.full(b, 2, np.int64),
+        "ego_velocity": np.zeros((b, 2), np.float32), "command": np.full(b, 2, np.int64),
     }
     flags = np.zeros((b, len(SUPERVISION_FLAGS)), bool)
     for i, s in enumerate(samples):
@@ -260,6 +262,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
             _fill(a["ego_future_mask"][i], ego.ego_future_valid.astype(bool))
             _fill(a["ego_history"][i], ego.ego_history)
             _fill(a["ego_history_mask"][i], ego.ego_history_valid.astype(bool))
+            a["ego_velocity"][i] = np.nan_to_num(np.asarray(ego.ego_velocity, np.float32)[:2])
             a["command"][i] = int(ego.command)
         flags[i] = s.supervision.as_tuple()
     t = {k: torch.from_numpy(v) for k, v in a.items()}

@@ -19,8 +19,8 @@ Gaussians the flow does not move), at the position embedding of its current mean
 last layer starts near zero, so a fresh model's refined plan equals the first one.
 
 With ``velocity_base`` (it needs the ego history) the decoded displacements are added to the
-constant-velocity extrapolation of the LiDAR origin's last 0.5 s (standing still where that history
-step is missing): the network then predicts how the ego will deviate from keeping its speed, instead of
+constant-velocity extrapolation of the LiDAR origin's last 0.5 s (of the ego velocity where that
+history step is missing): the network then predicts how the ego will deviate from keeping its speed, instead of
 building every metre of the plan out of output weights that AdamW moves by about ``lr`` per step.
 """
 
@@ -66,21 +66,25 @@ def _decode(raw: Tensor, base: Tensor) -> Tensor:
     return torch.cat([xy, yaw[..., None]], dim=-1)
 
 
-def velocity_base(lidar_xy: Tensor, history: Tensor, history_mask: Tensor, steps: int) -> Tensor:
+def velocity_base(lidar_xy: Tensor, history: Tensor, history_mask: Tensor, velocity: Tensor, steps: int,
+                  dt: float = 0.5) -> Tensor:
     """Constant-velocity displacements of the LiDAR origin from its last history step.
 
     Args:
         lidar_xy: ``(B, 2)`` the LiDAR origin now, ego frame, metres (``ego_from_lidar[:, :2, 3]``).
         history: ``(B, H, 2+)`` past LiDAR positions, oldest first, ego frame; the last is 0.5 s ago.
         history_mask: ``(B, H)`` bool.
-        steps: future waypoints ``F``.
+        velocity: ``(B, 2)`` the ego velocity, m/s, ego frame, used where the last history step is
+            missing (a scene's first keyframe).
+        steps, dt: future waypoints ``F`` and their spacing (s).
     Returns:
-        ``(B, F, 2)`` float32 ``lidar_xy + k · (lidar_xy - history[:, -1])`` for ``k = 1..F`` (the
-        constant-velocity baseline's waypoints); where the last history step is missing, ``lidar_xy``
-        (standing still: the network's displacements then carry the whole plan).
+        ``(B, F, 2)`` float32 ``lidar_xy + k · step`` for ``k = 1..F``, ``step`` the last 0.5 s's
+        displacement or ``velocity · dt``: the waypoints of the constant-velocity baseline
+        (:func:`model.metrics.baselines.constant_velocity_plan`).
     """
     now = lidar_xy.float()
-    step = (now - history[:, -1, :2].float()) * history_mask[:, -1, None].float()
+    last = history_mask[:, -1, None]
+    step = torch.where(last, now - history[:, -1, :2].float(), velocity.float() * dt)
     k = torch.arange(1, steps + 1, device=step.device, dtype=step.dtype)
     return now[:, None, :] + k[None, :, None] * step[:, None, :]
 
@@ -115,8 +119,9 @@ class PlanningHead(nn.Module):
 
     def forward(self, gs: GaussianSet, motion_tokens: Tensor, map_tokens: Tensor, command: Tensor,
                 ego_history: Tensor | None = None, ego_history_mask: Tensor | None = None,
-                lidar_xy: Tensor | None = None) -> PlanOutput:
-        """``lidar_xy`` ``(B, 2)`` (the LiDAR origin in the ego frame, m) is needed with ``velocity_base``."""
+                lidar_xy: Tensor | None = None, ego_velocity: Tensor | None = None) -> PlanOutput:
+        """``lidar_xy`` ``(B, 2)`` (the LiDAR origin in the ego frame, m) and ``ego_velocity`` ``(B, 2)``
+        (m/s) are needed with ``velocity_base``."""
         b = gs.means.shape[0]
         q = self.ego_query.expand(b, -1, -1) + self.command_embed(command.clamp(0, NUM_COMMANDS - 1))[:, None]
         if self.history is not None and ego_history is not None:
@@ -133,8 +138,9 @@ class PlanningHead(nn.Module):
         for layer in self.layers:
             q = layer(q, zero_pos, memory, pos)
         raw = self.out(q[:, 0]).float().reshape(b, self.future_steps, 4)     # waypoints: float32 under autocast
-        if self.velocity_base and ego_history is not None and ego_history_mask is not None and lidar_xy is not None:
-            base = velocity_base(lidar_xy, ego_history, ego_history_mask, self.future_steps)
+        if self.velocity_base and ego_history is not None and ego_history_mask is not None \
+                and lidar_xy is not None and ego_velocity is not None:
+            base = velocity_base(lidar_xy, ego_history, ego_history_mask, ego_velocity, self.future_steps)
         else:
             base = raw.new_zeros(b, self.future_steps, 2)
         return PlanOutput(_decode(raw, base), q[:, 0], raw, base)

@@ -105,7 +105,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
     car, ped = DETECTION_CLASSES.index("car"), DETECTION_CLASSES.index("pedestrian")
     out: dict[str, list] = {k: [] for k in (
         "images", "occ", "mask", "flow", "fut", "fut_pose", "boxes", "vel", "labels", "bmask", "bfut", "bfmask",
-        "polys", "plabels", "pmask", "ego_future", "ego_history", "command", "prev")}
+        "polys", "plabels", "pmask", "ego_future", "ego_history", "ego_velocity", "command", "prev")}
     nmax, mmax = 6, 6
     for i in range(batch_size):
         rng = np.random.default_rng(seed * 1000 + i)
@@ -150,7 +150,8 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
             ego_future.append([lidar[0], lidar[1], yaw_e])
         lateral = ego_future[-1][1]
         command = 1 if lateral > 2.0 else (0 if lateral < -2.0 else 2)
-        history = [[_EGO_FROM_LIDAR[0, 3] - v_ego * 0.5 * k, _EGO_FROM_LIDAR[1, 3], 0.0] for k in range(1, 5)]
+        # oldest first, the last 0.5 s ago (the label store's order)
+        history = [[_EGO_FROM_LIDAR[0, 3] - v_ego * 0.5 * k, _EGO_FROM_LIDAR[1, 3], 0.0] for k in range(4, 0, -1)]
         boxes = np.zeros((nmax, 7))
         boxes[:n_obj] = np.concatenate([c_arr, s_arr, y_arr[:, None]], axis=1)
         vel = np.zeros((nmax, 2))
@@ -192,6 +193,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
         out["pmask"].append(plabels >= 0)
         out["ego_future"].append(np.array(ego_future))
         out["ego_history"].append(np.array(history))
+        out["ego_velocity"].append(np.array([v_ego, 0.0]))
         out["command"].append(command)
         out["prev"].append(prev)
 
@@ -221,7 +223,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
         map_polylines=f32("polys"), map_labels=i64("plabels"), map_mask=bl("pmask"),
         ego_future=f32("ego_future"), ego_future_mask=torch.ones(b, steps, dtype=torch.bool),
         ego_history=f32("ego_history"), ego_history_mask=torch.ones(b, 4, dtype=torch.bool),
-        command=torch.as_tensor(out["command"], dtype=torch.int64),
+        ego_velocity=f32("ego_velocity"), command=torch.as_tensor(out["command"], dtype=torch.int64),
         supervision=Supervision.all_true(b),
         tokens=[f"synthetic{seed:04d}{i:03d}" for i in range(b)], prev_tokens=[""] * b,
         scenes=[f"synthetic-scene-{seed:04d}-{i:03d}" for i in range(b)],

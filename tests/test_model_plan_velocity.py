@@ -31,6 +31,7 @@ def _fresh(velocity_base: bool):
     batch.ego_history[:, :, :2] = lidar[:, None] + steps
     batch.ego_history_mask[:] = True
     batch.ego_history_mask[1, -1] = False
+    batch.ego_velocity[:] = torch.tensor([4.0, -1.0])           # sample 1 falls back on it
     return model, batch
 
 
@@ -40,9 +41,9 @@ def test_a_fresh_planner_with_the_velocity_base_is_the_constant_velocity_baselin
         plan = model(batch).plan.waypoints[..., :2].numpy()
     for i in range(2):
         want = constant_velocity_plan(batch.ego_from_lidar[i, :2, 3].numpy(), batch.ego_history[i].numpy(),
-                                      batch.ego_history_mask[i].numpy(), np.zeros(2))
+                                      batch.ego_history_mask[i].numpy(), batch.ego_velocity[i].numpy())
         np.testing.assert_allclose(plan[i], want, atol=0.02)   # the refinement starts near, not at, zero
-    assert np.abs(plan[0, -1] - plan[1, -1]).max() > 5.0      # sample 1 stands still without its last step
+    assert plan[1, -1, 1] < -2.0                               # sample 1 drives its velocity, to the right
 
 
 def test_without_the_base_a_fresh_planner_drives_the_mean_whatever_the_history():
