@@ -33,6 +33,7 @@ from datatools.nuscenes_source import NuScenesSource
 from datatools.records import Annotations, Keyframe, LidarSweep, SceneRecord
 from datatools.supervision import OCC_UNKNOWN
 from labels.config import OccConfig
+from labels.heights import GroundCells, SceneHeights, ground_cells, recover_heights
 from labels.problems import Problem
 
 __all__ = ["ObjectCloud", "KeyframeBoxes", "SceneAggregate", "aggregate_scene", "enlarged_boxes",
@@ -93,6 +94,9 @@ class SceneAggregate:
         num_scans_total: scans of the scene (keyframes and sweeps).
         has_lidarseg: True when at least one keyframe of the scene has usable lidarseg.
         problems: what went wrong, each naming file and sample.
+        heights: the height correction of every scan's ego pose (default mode; identity in
+            ``faithful``), already applied to everything above: ``keyframes`` carry corrected poses
+            and boxes, the points are placed with corrected poses.
     """
 
     scene: SceneRecord
@@ -108,6 +112,7 @@ class SceneAggregate:
     num_scans_total: int
     has_lidarseg: bool
     problems: tuple
+    heights: SceneHeights
 
 
 def enlarged_boxes(boxes: Boxes3D, config: OccConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -220,17 +225,23 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
     scan_parts: list[np.ndarray] = []
     scan_origins: list[np.ndarray] = []
     labelled_parts: list[np.ndarray] = []
+    labelled_sweep: list[int] = []  # sweep index of each labelled part
+    origin_sweep: list[int] = []  # sweep index of each usable scan
+    cells: list[GroundCells | None] = []
     class_parts: list[np.ndarray] = []
     obj_points: dict[str, list[np.ndarray]] = {}
     obj_origins: dict[str, list[np.ndarray]] = {}
     has_lidarseg = any(kb.keyframe.lidarseg_path is not None for kb in kf_boxes)
     num_scans = 0
     prev_kf: KeyframeBoxes | None = None
-    for sweep in sweeps:
+    last_kf = kf_boxes[-1]
+    for j, sweep in enumerate(sweeps):
         kf_index = by_token.get(sweep.token)
         if kf_index is not None:
             current = kf_boxes[kf_index]
             boxes = current.boxes
+        elif sweep.timestamp > last_kf.keyframe.lidar.timestamp:  # after the scene's last keyframe
+            boxes = _shifted(last_kf.boxes, (sweep.timestamp - last_kf.keyframe.lidar.timestamp) * 1e-6)
         else:
             nxt = next((kb for kb in kf_boxes if kb.keyframe.token == sweep.sample_token), None)
             boxes = _sweep_boxes(src, sweep, prev_kf, nxt, config)
@@ -239,6 +250,7 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
             raw = src.load_points(sweep, "lidar")
         except DataError as err:
             problems.append(Problem.from_error(err, "skipped_sweep", sample))
+            cells.append(None)
             if kf_index is not None:
                 prev_kf = kf_boxes[kf_index]
             continue
@@ -252,10 +264,12 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
         else:
             owner = np.full(len(pts), -1, np.int64)
         static = owner < 0
+        cells.append(ground_cells(pts[static], sweep.global_from_ego, config.heights))
         static_scene = transform_points(scene_from_global, pts[static]).astype(np.float32)
         static_parts.append(static_scene)
         scan_parts.append(np.full(len(static_scene), len(scan_origins), np.int32))
         scan_origins.append(transform_points(scene_from_global, sensor[None])[0].astype(np.float32))
+        origin_sweep.append(j)
         if (~static).any():
             idx = np.flatnonzero(~static)
             order = idx[np.argsort(owner[idx], kind="stable")]
@@ -272,8 +286,26 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
             classes = _keyframe_classes(src, kf, len(raw), has_lidarseg, problems)
             if classes is not None:
                 labelled_parts.append(static_scene)
+                labelled_sweep.append(j)
                 class_parts.append(classes[keep][static])
             prev_kf = kf_boxes[kf_index]
+
+    poses = np.array([sw.global_from_ego for sw in sweeps]).reshape(-1, 4, 4)
+    times = np.array([sw.timestamp for sw in sweeps], np.int64)
+    if config.mode == "default" and config.heights.recover:
+        heights = recover_heights(poses, times, cells, config.heights)
+    else:
+        heights = SceneHeights.identity(times)
+    # A global height step is a shift along the global z axis, expressed in the scene frame. The
+    # first scan is the first keyframe, whose correction is 0: the scene frame does not move.
+    up = scene_from_global[:3, 2].astype(np.float32)
+    for parts, index in ((static_parts, origin_sweep), (labelled_parts, labelled_sweep)):
+        for i, j in enumerate(index):
+            if heights.dz[j] != 0.0:
+                parts[i] = parts[i] + np.float32(heights.dz[j]) * up
+    scan_origins = [o + np.float32(heights.dz[j]) * up for o, j in zip(scan_origins, origin_sweep)]
+    kf_boxes = [KeyframeBoxes(heights.keyframe(kb.keyframe), heights.boxes(kb.boxes, kb.keyframe.lidar.timestamp),
+                              kb.category) for kb in kf_boxes]
 
     objects = {}
     for inst in sorted(obj_points):
@@ -298,7 +330,7 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
         labelled_points=cat(labelled_parts, (0, 3), np.float32),
         labelled_classes=cat(class_parts, (0,), np.uint8),
         objects=objects, keyframes=tuple(kf_boxes), num_scans=num_scans, num_scans_total=len(sweeps),
-        has_lidarseg=has_lidarseg, problems=tuple(problems))
+        has_lidarseg=has_lidarseg, problems=tuple(problems), heights=heights)
 
 
 def _keyframe_classes(src: NuScenesSource, kf: Keyframe, num_points: int, scene_has_lidarseg: bool,

@@ -15,13 +15,16 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 
 from datatools.grid import DEFAULT_GRID, GridSpec
+from labels.heights import HeightConfig
 
 __all__ = ["OccConfig", "MODES"]
 
 MODES: tuple[str, ...] = ("default", "faithful")
-"""``default``: the static map is meshed once per scene and every object once in its own box frame,
-then placed per keyframe. ``faithful``: SurroundOcc's loop, one Poisson reconstruction of the whole
-merged cloud per keyframe. Both share aggregation, voxelization and semantics."""
+"""``default``: every scan's ego height is recovered (:mod:`labels.heights`) and the corrected poses
+are used throughout; the static map is meshed once per scene and every object once in its own box
+frame, then placed per keyframe. ``faithful``: the poses as given (z = 0 in nuScenes) and
+SurroundOcc's loop, one Poisson reconstruction of the whole merged cloud per keyframe. Both share
+aggregation, voxelization and semantics."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,7 @@ class OccConfig:
             meshed; its points themselves mark its voxels.
         include_points: default mode: the voxels of the aggregated points themselves are occupied
             too (points lie on surfaces; the mesh only adds between them).
+        heights: default mode: the ego height recovery (ground registration between scans).
         semantic_max_distance: an occupied voxel takes the class of its nearest labelled point only
             when that point is within this distance of the voxel centre; otherwise it is 0 (ignore),
             not guessed. SurroundOcc has no cap.
@@ -93,12 +97,15 @@ class OccConfig:
     min_object_points_to_mesh: int = 50
     include_points: bool = True
     semantic_max_distance: float = 1.0
+    heights: HeightConfig = field(default_factory=HeightConfig)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"OccConfig.mode must be one of {MODES}, got {self.mode!r}")
         if isinstance(self.grid, dict):
             object.__setattr__(self, "grid", GridSpec.from_dict(self.grid))
+        if isinstance(self.heights, dict):
+            object.__setattr__(self, "heights", HeightConfig(**self.heights))
         object.__setattr__(self, "ego_half_extent", tuple(float(v) for v in self.ego_half_extent))
         if len(self.ego_half_extent) != 3:
             raise ValueError(f"OccConfig.ego_half_extent needs 3 values, got {self.ego_half_extent}")
@@ -138,6 +145,8 @@ class OccConfig:
             kw["grid"] = GridSpec.from_dict(kw["grid"])
         if "ego_half_extent" in kw:
             kw["ego_half_extent"] = tuple(kw["ego_half_extent"])
+        if "heights" in kw:
+            kw["heights"] = HeightConfig(**kw["heights"])
         return cls(**kw)
 
     def fingerprint(self) -> str:

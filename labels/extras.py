@@ -44,6 +44,7 @@ from datatools.supervision import SUPERVISION_FLAGS
 from labels.agents import AGENT_FUTURE_STEPS, agent_labels
 from labels.flow import FlowConfig, box_motion, occupancy_flow
 from labels.future import FUTURE_STEPS, future_labels
+from labels.heights import SceneHeights
 from labels.problems import Problem
 from labels.trajectory import ego_trajectory
 from labels.vectormap import MapIndex, VectorMapConfig, vector_map
@@ -166,11 +167,15 @@ class SceneExtras:
             was not built.
         grid: the label grid.
         config: parameters.
+        heights: the scene's ego height correction (:class:`labels.heights.SceneHeights`, as the
+            occupancy used it); applied to the scans' poses and the boxes, so that trajectories,
+            agents, flow and future warps share the occupancy's frames. ``keyframes`` are expected
+            with it applied already (``SceneAggregate.keyframes``). None: the poses as given.
     """
 
     def __init__(self, src: NuScenesSource, keyframes: Sequence[Keyframe],
                  semantics: Sequence[Optional[np.ndarray]], grid: GridSpec,
-                 config: ExtrasConfig = ExtrasConfig()) -> None:
+                 config: ExtrasConfig = ExtrasConfig(), heights: Optional[SceneHeights] = None) -> None:
         if len(semantics) != len(keyframes):
             raise ValueError(f"{len(semantics)} occupancy grids for {len(keyframes)} keyframes")
         self.src = src
@@ -183,6 +188,10 @@ class SceneExtras:
         self.annotated = any(len(a) for a in self.annotations)
         scene_name = self.keyframes[0].scene_name if self.keyframes else ""
         scans = src.sweeps(scene_name) if self.keyframes else []
+        if heights is not None:
+            self.annotations = [heights.annotations(a, kf.lidar.timestamp)
+                                for a, kf in zip(self.annotations, self.keyframes)]
+            scans = [heights.sweep(s) for s in scans]
         self._scan_times = np.array([s.timestamp for s in scans], np.int64)
         self._scan_poses = np.array([s.global_from_ego for s in scans]).reshape(-1, 4, 4)
         self._can_bus = src.can_bus_dir()

@@ -127,6 +127,9 @@ class SampleResult:
         reasons: flag -> why it is False.
         occupied_voxels: voxels that are neither empty (17) nor outside the grid.
         exports: export name -> file relative to the store root.
+        pose_height: metres added to the recorded ego pose's z at this keyframe by the height
+            recovery (:mod:`labels.heights`; 0 in faithful mode); every label of the sample is in
+            the frame of the corrected pose.
     """
 
     token: str
@@ -137,17 +140,18 @@ class SampleResult:
     reasons: dict
     occupied_voxels: int
     exports: dict = field(default_factory=dict)
+    pose_height: float = 0.0
 
     def to_dict(self) -> dict:
         return {"token": self.token, "index": self.index, "timestamp": self.timestamp, "path": self.path,
                 "flags": {f: bool(self.flags[f]) for f in SUPERVISION_FLAGS},
                 "reasons": dict(sorted(self.reasons.items())), "occupied_voxels": self.occupied_voxels,
-                "exports": dict(sorted(self.exports.items()))}
+                "exports": dict(sorted(self.exports.items())), "pose_height": round(self.pose_height, 4)}
 
     @classmethod
     def from_dict(cls, d: dict) -> SampleResult:
         return cls(d["token"], d["index"], d["timestamp"], d["path"], dict(d["flags"]), dict(d["reasons"]),
-                   d["occupied_voxels"], dict(d.get("exports", {})))
+                   d["occupied_voxels"], dict(d.get("exports", {})), float(d.get("pose_height", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -330,7 +334,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
     grids = {kf.token: semantics for kf, semantics, _ in built}
     scene_kfs = [kb.keyframe for kb in agg.keyframes]
     scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
-                               extras_config(config)) if task.extras else None
+                               extras_config(config), agg.heights) if task.extras else None
     if scene_extras is not None:
         problems.extend(scene_extras.problems)
     t_extras += time.perf_counter() - t2
@@ -363,7 +367,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         t_write += time.perf_counter() - t3
         occupied = int((semantics != 17).sum())
         samples.append(SampleResult(kf.token, kf.index, kf.timestamp, f"{task.scene}/{kf.token}/{LABELS_FILE}",
-                                    flags, reasons, occupied, export_paths))
+                                    flags, reasons, occupied, export_paths, agg.heights.at(kf.lidar.timestamp)))
     samples.sort(key=lambda s: s.index)
     timing = SceneTiming(t_aggregate, t_surface, t_label, t_extras, t_write, time.perf_counter() - t_start)
     result = SceneResult(task.scene, scene.token, "done", tuple(samples), tuple(problems), timing,

@@ -60,6 +60,9 @@ class SynthConfig:
         truth: write the analytic ground truth beside the dataroot.
         truth_grid: the grid of the truth occupancy (in each keyframe's ego frame).
         jpeg_quality: 1..100.
+        grade_deg: a hilly world: the whole town is tilted so that its roads along both town axes
+            rise at this grade (degrees; 0 is level), with a cross slope of the same angle. Recorded as nuScenes records it: ego poses
+            with the true pitch and roll and translation z = 0, boxes consistent with those poses.
     """
 
     scenes: int = 2
@@ -78,6 +81,7 @@ class SynthConfig:
     truth: bool = True
     truth_grid: GridSpec = DEFAULT_GRID
     jpeg_quality: int = 90
+    grade_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scenes < 1:
@@ -96,6 +100,8 @@ class SynthConfig:
             raise ValueError("agent_density must be >= 0")
         if self.val_scenes is not None and not 0 <= self.val_scenes < max(self.scenes, 1):
             raise ValueError(f"val_scenes must be in 0..{self.scenes - 1}, got {self.val_scenes}")
+        if not -15.0 <= self.grade_deg <= 15.0:
+            raise ValueError(f"grade_deg must be within +-15 degrees, got {self.grade_deg}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError("jpeg_quality must be in 1..100")
         if self.location not in ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",

@@ -32,7 +32,7 @@ from datatools.geometry import make_transform, transform_points, yaw_to_matrix
 from datatools.synth.cameras import CAMERAS, render
 from datatools.synth.config import SynthConfig
 from datatools.synth.lidar import LidarScan, ego_from_lidar, scan
-from datatools.synth.mapgen import build_map, write_map_expansion, write_raster
+from datatools.synth.mapgen import MapGeometry, build_map, write_map_expansion, write_raster
 from datatools.synth.summary import SynthSummary
 from datatools.synth.truth import truth_occupancy
 from datatools.synth.world import SceneWorld, World, build_world
@@ -99,7 +99,7 @@ def generate(config: SynthConfig, out: Path, overwrite: bool = False, progress: 
     tables = NuScenesTables(config.seed)
     seed = config.seed
     version = config.version
-    geom = build_map(world.town)
+    geom = _recorded_map(build_map(world.town), world)
     map_token = tables.token("map/town")
     write_map_expansion(geom, world.town, out / "maps" / "expansion" / f"{config.location}.json", seed)
     write_raster(geom, world.town, out / "maps" / f"{map_token}.png")
@@ -128,7 +128,8 @@ def generate(config: SynthConfig, out: Path, overwrite: bool = False, progress: 
     if config.truth:
         (out / "truth").mkdir(exist_ok=True)
         doc = {"seed": seed, "version": version, "location": config.location,
-               "grid": config.truth_grid.to_dict(), "road_z": world.town.road_z,
+               "grid": config.truth_grid.to_dict(), "road_z": world.town.road_z, "grade_deg": config.grade_deg,
+               "global_from_level": world.global_from_level().tolist(),
                "global_from_town": world.town.global_from_town().tolist(),
                "scenes": description_scenes, "map": _describe_map(geom)}
         (out / "truth" / "world.json").write_text(json.dumps(doc, indent=1))
@@ -194,7 +195,7 @@ def _write_scene(world: World, scene: SceneWorld, tables: NuScenesTables, sensor
         _add_sample_data(tables, sd_token, sample_tokens[k], calib["LIDAR_TOP"], int(ts), "pcd", key, 0, 0,
                          filename, lidar_tokens[j - 1] if j > 0 else "",
                          lidar_tokens[j + 1] if j + 1 < len(scan_ts) else "",
-                         world.global_from_ego(scene, int(ts)))
+                         world.recorded_ego_pose(scene, int(ts)))
         counts["points"] += len(sc.points)
         if key:
             counts["keyframes"] += 1
@@ -257,7 +258,7 @@ def _write_keyframe(world: World, scene: SceneWorld, k: int, sc: LidarScan, sd_t
             toks = cam_tokens[cam.channel]
             _add_sample_data(tables, toks[k], sample_tokens[k], calib[cam.channel], r.timestamp, "jpg", True, w, h,
                              filename, toks[k - 1] if k > 0 else "", toks[k + 1] if k + 1 < scene.samples else "",
-                             r.global_from_ego)
+                             world.recorded_ego_pose(scene, r.timestamp))
             visible += r.visible
             unoccluded += r.unoccluded
             counts["images"] += 1
@@ -266,6 +267,7 @@ def _write_keyframe(world: World, scene: SceneWorld, k: int, sc: LidarScan, sd_t
         unoccluded = np.maximum(sc.hits_per_owner, 1)
     points_global = transform_points(sc.global_from_lidar, sc.points[:, :3].astype(np.float64))
     t = scene.seconds(ts)
+    ego_height = float(world.true_ego_pose(scene, ts)[2, 3])
     for i, a in enumerate(scene.agents):
         if not annotated[i, k]:
             continue
@@ -273,14 +275,15 @@ def _write_keyframe(world: World, scene: SceneWorld, k: int, sc: LidarScan, sd_t
         inside = points_in_boxes_mask(points_global, centre[None], np.array([a.size]), np.array([a.yaw]))[:, 0]
         frac = visible[i] / unoccluded[i] if unoccluded[i] > 0 else 0.0
         vis = "1" if frac < 0.4 else "2" if frac < 0.6 else "3" if frac < 0.8 else "4"
-        _, rot = pose_record(make_transform(yaw_to_matrix(a.yaw), centre))
+        rec_centre, rec_yaw = world.recorded_box(centre, a.yaw, ego_height)
+        _, rot = pose_record(make_transform(yaw_to_matrix(rec_yaw), rec_centre))
         length, w, h = a.size
         prev_tok = ann_tokens[i][k - 1] if k > 0 else ""
         next_tok = ann_tokens[i][k + 1] if k + 1 < scene.samples else ""
         tables.add("sample_annotation", {
             "token": ann_tokens[i][k], "sample_token": sample_tokens[k], "instance_token": a.instance_token,
             "visibility_token": vis, "attribute_tokens": [tables.attribute_token(a.attribute)] if a.attribute else [],
-            "translation": [float(v) for v in centre], "size": [float(w), float(length), float(h)], "rotation": rot,
+            "translation": [float(v) for v in rec_centre], "size": [float(w), float(length), float(h)], "rotation": rot,
             "prev": prev_tok, "next": next_tok, "num_lidar_pts": int(inside.sum()), "num_radar_pts": 0})
         counts["boxes"] += 1
     if config.truth:
@@ -297,19 +300,21 @@ def _scene_text(scene: SceneWorld) -> str:
 
 
 def _describe_scene(world: World, scene: SceneWorld, tables: NuScenesTables, annotated: np.ndarray) -> dict:
-    """The analytic truth of one scene for ``truth/world.json``."""
+    """The analytic truth of one scene for ``truth/world.json`` (recorded global frame; the ego's
+    ``translation`` is its true position, with the height the recorded pose leaves out)."""
     ts = scene.keyframe_timestamps()
+    h = world.global_from_level()
     ego = []
     for k, t in enumerate(ts):
-        g = world.global_from_ego(scene, int(t))
+        g = world.true_ego_pose(scene, int(t))
         ego.append({"sample_token": tables.token(f"sample/{scene.name}/{k}"), "timestamp": int(t),
                     "translation": [float(v) for v in g[:3, 3]],
                     "yaw": float(np.arctan2(g[1, 0], g[0, 0])),
-                    "velocity": [float(v) for v in world.ego_velocity(scene, int(t))]})
+                    "velocity": [float(v) for v in h[:3, :3] @ world.ego_velocity(scene, int(t))]})
     yaws = np.unwrap([e["yaw"] for e in ego])
     agents = []
     for i, a in enumerate(scene.agents):
-        centres = a.center_at(scene.seconds(ts))
+        centres = a.center_at(scene.seconds(ts)) @ h[:3, :3].T + h[:3, 3]
         agents.append({"name": a.name, "instance_token": a.instance_token, "category": a.category,
                        "attribute": a.attribute, "size_lwh": [float(v) for v in a.size], "yaw": a.yaw,
                        "velocity": [float(v) for v in a.velocity], "moving": a.moving,
@@ -320,6 +325,19 @@ def _describe_scene(world: World, scene: SceneWorld, tables: NuScenesTables, ann
     return {"name": scene.name, "token": scene.token, "turn": scene.turn,
             "yaw_change_deg": float(np.rad2deg(yaws[-1] - yaws[0])), "lidarseg": scene.lidarseg,
             "ego": ego, "agents": agents}
+
+
+def _recorded_map(geom: MapGeometry, world: World) -> MapGeometry:
+    """The level town's map in the recorded global frame (the ground projection of the tilted town;
+    identity for a level world). Lane headings are unchanged: the town's axes stay perpendicular."""
+    if world.config.grade_deg == 0.0:
+        return geom
+    xy = world.recorded_xy
+    return MapGeometry([xy(p) for p in geom.road_pieces], [xy(p) for p in geom.intersections],
+                       [(xy(p), xy(left), xy(right), heading) for p, left, right, heading in geom.lanes],
+                       [xy(p) for p in geom.road_dividers], [xy(p) for p in geom.lane_dividers],
+                       [xy(p) for p in geom.crossings], [xy(p) for p in geom.walkways],
+                       list(geom.piece_of_divider), list(geom.piece_of_crossing))
 
 
 def _describe_map(geom) -> dict:

@@ -121,10 +121,68 @@ class World:
         raise DataError(f"timestamp {timestamp_us} is in no scene of this world", kind="bad_timestamp")
 
     def global_from_ego(self, scene: SceneWorld, timestamp_us: int) -> np.ndarray:
-        """``(4, 4)`` ego pose at ``timestamp_us`` (zero z translation, yaw only, like nuScenes)."""
+        """``(4, 4)`` ego pose at ``timestamp_us`` in the *level* frame (yaw only, z = 0).
+
+        Sensors, cameras and the truth are computed in this frame: a hilly world is the level world
+        tilted as a whole (:meth:`global_from_level`), so every relative geometry is the same. What
+        a dataroot records is :meth:`recorded_ego_pose` of it.
+        """
         x, y, yaw = scene.path.pose(np.array([scene.seconds(timestamp_us)]))[0]
         xy = self.town.to_global(np.array([[x, y]]))[0]
         return make_transform(yaw_to_matrix(yaw + self.town.yaw), [xy[0], xy[1], 0.0])
+
+    def global_from_level(self) -> np.ndarray:
+        """``(4, 4)`` rigid: the level world's frame -> the recorded global frame.
+
+        The world is built level. With ``config.grade_deg`` it is rotated as a whole through the town
+        origin so that the ground is the plane ``z = tan(grade) (x + y)`` in town coordinates: every
+        road, along either town axis, rises (or falls) at that grade with a cross slope of the same
+        angle, so each drive has ego pitch, roll and height changing along it. Identity for a level
+        world.
+        """
+        tilt = np.arctan(np.sqrt(2.0) * np.tan(np.deg2rad(self.config.grade_deg)))
+        c, s = np.cos(self.town.yaw), np.sin(self.town.yaw)
+        axis = np.array([-c - s, c - s, 0.0]) / np.sqrt(2.0)  # town (-1, 1) / sqrt 2, in the global frame
+        k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+        rot = np.eye(3) + np.sin(-tilt) * k + (1.0 - np.cos(-tilt)) * (k @ k)  # Rodrigues: rises along town (1, 1)
+        pivot = np.array([self.town.offset[0], self.town.offset[1], 0.0])
+        return make_transform(rot, pivot - rot @ pivot)
+
+    def true_ego_pose(self, scene: SceneWorld, timestamp_us: int) -> np.ndarray:
+        """``(4, 4)`` the ego's true pose in the recorded global frame (with its real height)."""
+        return self.global_from_level() @ self.global_from_ego(scene, timestamp_us)
+
+    def recorded_ego_pose(self, scene: SceneWorld, timestamp_us: int) -> np.ndarray:
+        """``(4, 4)`` the ego pose as nuScenes records it: the true rotation (pitch and roll of the road
+        included) with translation z = 0, since the localisation has no height."""
+        pose = self.true_ego_pose(scene, timestamp_us)
+        pose[2, 3] = 0.0
+        return pose
+
+    def recorded_box(self, center_level: np.ndarray, yaw_level: float, ego_height: float) -> tuple[np.ndarray, float]:
+        """A box as nuScenes annotates it: consistent with the keyframe's z = 0 ego pose.
+
+        Args:
+            center_level: ``(3,)`` box centre in the level frame, metres.
+            yaw_level: box heading in the level frame, radians.
+            ego_height: true z of the keyframe's ego pose in the recorded frame (``true_ego_pose``).
+        Returns:
+            ``(centre (3,), yaw)`` in the recorded global frame: the true centre lowered by the ego's
+            height (so that, seen through the recorded pose, the box sits where the keyframe's points
+            are) and the heading of the tilted box projected on the ground plane (yaw only).
+        """
+        h = self.global_from_level()
+        centre = h[:3, :3] @ np.asarray(center_level, np.float64) + h[:3, 3]
+        centre[2] -= ego_height
+        d = h[:3, :3] @ np.array([np.cos(yaw_level), np.sin(yaw_level), 0.0])
+        return centre, float(np.arctan2(d[1], d[0]))
+
+    def recorded_xy(self, xy_level: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` level-frame ground positions -> their recorded global ``(N, 2)`` (for the map)."""
+        xy = np.asarray(xy_level, np.float64).reshape(-1, 2)
+        h = self.global_from_level()
+        p = np.concatenate([xy, np.full((len(xy), 1), self.town.road_z)], axis=1)
+        return (p @ h[:3, :3].T + h[:3, 3])[:, :2]
 
     def ego_velocity(self, scene: SceneWorld, timestamp_us: int) -> np.ndarray:
         """``(3,)`` global ego velocity at ``timestamp_us``, m/s."""
