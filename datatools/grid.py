@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GridSpec", "DEFAULT_GRID", "OCC3D_GRID"]
+__all__ = ["GridSpec", "DEFAULT_GRID", "SURROUNDOCC_GRID", "OCC3D_GRID"]
 
 
 @dataclass(frozen=True)
@@ -24,8 +24,8 @@ class GridSpec:
         voxel_size: ``(vx, vy, vz)`` edge lengths, metres.
     """
 
-    range_min: tuple[float, float, float] = (-50.0, -50.0, -5.0)
-    range_max: tuple[float, float, float] = (50.0, 50.0, 3.0)
+    range_min: tuple[float, float, float] = (-50.0, -50.0, -3.25)
+    range_max: tuple[float, float, float] = (50.0, 50.0, 4.75)
     voxel_size: tuple[float, float, float] = (0.5, 0.5, 0.5)
 
     def __post_init__(self) -> None:
@@ -128,7 +128,15 @@ class GridSpec:
 
 
 DEFAULT_GRID = GridSpec()
-"""SurroundOcc's grid: ``[-50, -50, -5, 50, 50, 3]`` m, 0.5 m voxels, shape ``(200, 200, 16)``."""
+"""The native label grid, keyframe ego frame: ``[-50, -50, -3.25, 50, 50, 4.75]`` m, 0.5 m voxels,
+shape ``(200, 200, 16)``. It holds SurroundOcc's physical volume (its ``z`` range ``[-5, 3]`` is in
+the LiDAR frame, whose origin is 1.84 m above the ego origin on the ground) with the road, at
+``z`` about 0, inside the layer ``[-0.25, 0.25)`` instead of on a boundary; 3 layers lie below
+the road and 9 above it (the top at 4.75 m holds bus and truck roofs, canopies and poles)."""
+
+SURROUNDOCC_GRID = GridSpec((-50.0, -50.0, -5.0), (50.0, 50.0, 3.0), (0.5, 0.5, 0.5))
+"""SurroundOcc's grid, **in the keyframe's LiDAR frame**: ``[-50, -50, -5, 50, 50, 3]`` m, 0.5 m
+voxels, shape ``(200, 200, 16)``; the grid of the SurroundOcc export."""
 
 OCC3D_GRID = GridSpec((-40.0, -40.0, -1.0), (40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
 """Occ3D-nuScenes' grid: ``[-40, -40, -1, 40, 40, 5.4]`` m, 0.4 m voxels, shape ``(200, 200, 16)``."""

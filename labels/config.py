@@ -1,7 +1,7 @@
 """The one frozen configuration of the occupancy label generator (``gaussianad-data build-occ``).
 
 Defaults are SurroundOcc's generator settings where it has one (Poisson depth 10, density quantile
-0.1, kNN 20 for normals, a ±3 m ego cube, 0.5 m voxels over ``[-50, -50, -5, 50, 50, 3]``, boxes
+0.1, kNN 20 for normals, a ±3 m ego cube, 0.5 m voxels holding SurroundOcc's volume, boxes
 enlarged by 10 % and lowered by 0.1 m for the cut-out). The remaining fields are this project's
 additions (the fast default mode's downsampling and cell sizes, the semantic distance cap, the crop
 margin); each docstring says why. The whole dataclass is recorded in the label store's manifest and
@@ -72,9 +72,14 @@ class OccConfig:
         include_points: default mode: the voxels of the aggregated points themselves are occupied
             too (points lie on surfaces; the mesh only adds between them).
         heights: default mode: the ego height recovery (ground registration between scans).
-        semantic_max_distance: an occupied voxel takes the class of its nearest labelled point only
-            when that point is within this distance of the voxel centre; otherwise it is 0 (ignore),
-            not guessed. SurroundOcc has no cap.
+        semantic_max_distance: an occupied voxel takes the class of its nearest labelled point when
+            that point is within this distance of the voxel centre, plus ``semantic_reach_per_metre``
+            per metre of horizontal range (SurroundOcc has no cap; a fixed 1 m cap left 15 % of the
+            occupied voxels without a class, in stripes between far LiDAR rings).
+        semantic_reach_per_metre: growth of that reach with range (the gaps between rings grow).
+        semantic_propagate: the occupied voxels beyond every reach take the majority class of their
+            labelled neighbours, step by step along the surface (:func:`labels.semantics.propagate_labels`);
+            off, they are 0 (ignore).
     """
 
     mode: str = "default"
@@ -97,6 +102,8 @@ class OccConfig:
     min_object_points_to_mesh: int = 50
     include_points: bool = True
     semantic_max_distance: float = 1.0
+    semantic_reach_per_metre: float = 0.05
+    semantic_propagate: bool = True
     heights: HeightConfig = field(default_factory=HeightConfig)
 
     def __post_init__(self) -> None:
@@ -122,7 +129,8 @@ class OccConfig:
         for name in ("static_cell", "object_cell", "semantic_max_distance"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"OccConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("crop_margin", "static_downsample", "object_downsample", "box_lower"):
+        for name in ("crop_margin", "static_downsample", "object_downsample", "box_lower",
+                     "semantic_reach_per_metre"):
             if getattr(self, name) < 0:
                 raise ValueError(f"OccConfig.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -36,6 +36,7 @@ from datatools.atomic_io import (
 )
 from datatools.errors import DataError
 from datatools.geometry import invert_transform
+from datatools.grid import SURROUNDOCC_GRID
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
 from labels.aggregate import aggregate_scene
@@ -318,7 +319,8 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         exported = {}
         if EXPORT_NAME in task.exports:
             lidar_from_ego = invert_transform(kf.ego_from_lidar)
-            exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, config, lidar_from_ego))
+            exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, config, lidar_from_ego,
+                                                                     SURROUNDOCC_GRID))
         t2 = time.perf_counter()
         t_label += t2 - t1
 

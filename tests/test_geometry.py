@@ -121,7 +121,7 @@ def test_grid_index_round_trip_and_bounds():
     idx = np.array([[0, 0, 0], [199, 199, 15], [100, 37, 9]])
     np.testing.assert_array_equal(g.points_to_index(g.index_to_center(idx)), idx)
     # voxel i covers [min + i v, min + (i + 1) v)
-    assert g.points_to_index(np.array([[-50.0, -50.0, -5.0]])).tolist() == [[0, 0, 0]]
+    assert g.points_to_index(np.array([[-50.0, -50.0, -3.25]])).tolist() == [[0, 0, 0]]
     assert g.points_to_index(np.array([[-49.5000001, 0, 0]]))[0, 0] == 0
     assert not g.contains(np.array([[50.0, 0.0, 0.0]]))[0]
     assert g.voxel_centers().shape == (200, 200, 16, 3)

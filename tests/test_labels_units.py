@@ -34,7 +34,7 @@ def test_config_defaults_are_surroundocc_and_round_trip():
     c = OccConfig()
     assert (c.poisson_depth, c.density_quantile, c.normals_knn, c.ego_half_extent) == (10, 0.1, 20, (3.0, 3.0, 3.0))
     assert c.grid == DEFAULT_GRID and c.grid.shape == (200, 200, 16) and c.grid.voxel_size == (0.5, 0.5, 0.5)
-    assert c.grid.point_cloud_range == [-50, -50, -5, 50, 50, 3]
+    assert c.grid.point_cloud_range == [-50, -50, -3.25, 50, 50, 4.75]
     assert (c.box_scale, c.box_lower, c.mode) == (1.1, 0.1, "default")
     d = c.to_dict()
     assert OccConfig.from_dict(d) == c
@@ -183,3 +183,17 @@ def test_enlarged_boxes_grow_ten_percent_and_drop_the_bottom():
     bottom = center[0, 2] - size[0, 2] / 2
     top = center[0, 2] + size[0, 2] / 2
     assert bottom == pytest.approx(0.0 - 0.1) and top == pytest.approx(-0.1 + 2.2)
+
+
+def test_default_grid_holds_surroundoccs_volume_in_the_ego_frame() -> None:
+    """SurroundOcc's z range [-5, 3] is in the LiDAR frame, 1.84 m above the ego origin: the native
+    ego-frame grid holds that volume, the top of a 4.5 m object, and the road inside one layer."""
+    from datatools.grid import DEFAULT_GRID, SURROUNDOCC_GRID
+
+    lidar_z = 1.84
+    assert DEFAULT_GRID.shape == SURROUNDOCC_GRID.shape == (200, 200, 16)
+    assert DEFAULT_GRID.range_min[2] <= SURROUNDOCC_GRID.range_min[2] + lidar_z + 0.1
+    assert DEFAULT_GRID.range_max[2] >= SURROUNDOCC_GRID.range_max[2] + lidar_z - 0.1
+    assert DEFAULT_GRID.contains(np.array([[10.0, -20.0, 4.5]]))[0]
+    road = DEFAULT_GRID.points_to_index(np.array([[0.0, 0.0, -0.2], [0.0, 0.0, 0.0], [0.0, 0.0, 0.2]]))
+    assert len(set(road[:, 2])) == 1  # road returns +-0.2 m around z = 0 share one layer

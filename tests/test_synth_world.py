@@ -61,9 +61,9 @@ def test_truth_holds_every_lidar_point(nusc: NuScenes, synth_root: Path) -> None
         assert (at != OCC_EMPTY).mean() > 0.995, (at == OCC_EMPTY).mean()
         # ... and mostly with the point's class (kerbs and ground under feet go to the higher-priority class).
         assert (at == lidarseg_to_occ(labels[ok])).mean() > 0.9
-        # The whole ground is one voxel layer, [-0.5, 0) m: the road plane is at z = -0.25 m.
-        assert np.all(sem[:, :, 9] != OCC_EMPTY)
-        assert sem[100, 100, 9] == 11  # driveable surface under the ego
+        # The whole ground is one voxel layer, [-0.25, 0.25) m: the road plane is at z = 0.
+        assert np.all(sem[:, :, 6] != OCC_EMPTY)
+        assert sem[100, 100, 6] == 11  # driveable surface under the ego
         moving = np.linalg.norm(flow, axis=-1) > 0
         assert moving.any() and np.isin(sem[moving], OCC_DYNAMIC).all()
 

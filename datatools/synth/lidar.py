@@ -77,7 +77,7 @@ def _ray_grid(spec: LidarSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _ego_primitive() -> Primitives:
     """The ego car's body as a box in the ego frame (only used to occlude and drop its own returns)."""
     b = EGO_BODY
-    zr = -0.25
+    zr = -0.25  # body box from 0.1 m below the road to 1.46 m: its roof 0.38 m under the LiDAR (roof rack)
     return make_primitives([KIND_BOX], [(b.center_x, 0.0, zr + 0.15 + b.height / 2)],
                            [(b.length / 2, b.width / 2, b.height / 2)], [0.0], [31], [(0, 0, 0)], [0.0],
                            owner=EGO_OWNER)

@@ -10,10 +10,10 @@ Each has ``lanes_per_direction`` lanes of ``lane_width`` each way (right-hand tr
 ``kerb_height`` high and a sidewalk ``sidewalk_width`` wide on both sides. Pedestrian crossings lie
 on every road arm just outside each intersection, in line with the sidewalks of the crossing road.
 
-Heights, and why: the road surface is at ``z = -0.25`` m in the global frame. Ego poses have zero
-z translation, so the road is at ``z = -0.25`` in every ego frame too: the centre of the default
-grid's 0.5 m voxel layer ``[-0.5, 0)``, not on its boundary at 0, so ground points and ground truth
-never straddle two layers. Kerbs (top ``-0.10``) and lawns (top ``-0.12``) stay in that layer.
+Heights, and why: the road surface is at ``z = 0`` in the level frame, and the ego origin is on
+it (as in nuScenes), so the road is at ``z = 0`` in every ego frame: the centre of the default
+grid's 0.5 m voxel layer ``[-0.25, 0.25)``, not on a boundary, so ground points and ground truth
+never straddle two layers. Kerbs (top ``0.15``) and lawns (top ``0.13``) stay in that layer.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ class TownLayout:
     lane_width: float = 3.5
     lanes_per_direction: int = 2
     sidewalk_width: float = 3.0
-    road_z: float = -0.25
+    road_z: float = 0.0
     kerb_height: float = 0.15
     lawn_height: float = 0.13
     yaw: float = 0.3
