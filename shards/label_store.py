@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from datatools.errors import DataError
-from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.grid import GridSpec
 from datatools.supervision import SUPERVISION_FLAGS
 from shards.schema import MEMBERS
 
@@ -91,8 +91,11 @@ def open_label_store(root: Path | str) -> LabelStore:
     if not isinstance(doc, dict) or doc.get("format", _FORMAT) != _FORMAT:
         raise DataError(f"not a label store manifest (format {doc.get('format') if isinstance(doc, dict) else None!r})",
                         path, kind="bad_labels")
+    if "grid" not in doc:  # the default grid has changed over versions: never guess it
+        raise DataError("label manifest has no grid (a store from an old version: rebuild it)", path,
+                        kind="bad_labels")
     try:
-        grid = GridSpec.from_dict(doc["grid"]) if "grid" in doc else DEFAULT_GRID
+        grid = GridSpec.from_dict(doc["grid"])
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"label manifest has an invalid grid: {exc}", path, kind="bad_labels") from None
     flags: dict[str, tuple[bool, ...]] = {}

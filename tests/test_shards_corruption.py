@@ -151,3 +151,19 @@ def test_manifest_counts_and_parquet_must_match(shards):
     (shards / "stray.tar").write_bytes(b"")
     assert "not in the manifest" in verify_shards(shards, progress=False).describe()
     ShardManifest.load(shards)  # still a readable manifest: verify reports, it does not crash
+
+
+def test_a_label_manifest_without_a_grid_is_refused_by_name(tmp_path) -> None:
+    """The default grid changed between versions, so a store that does not say its grid is not read
+    with a guessed one."""
+    from shards.label_store import open_label_store
+
+    write_label_store(tmp_path, [("scene-a", "a" * 32)], DEFAULT_GRID)
+    path = tmp_path / "manifest.json"
+    doc = json.loads(path.read_text())
+    assert open_label_store(tmp_path).grid == DEFAULT_GRID
+    del doc["grid"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(DataError, match="no grid") as err:
+        open_label_store(tmp_path)
+    assert err.value.path == str(path)
