@@ -221,18 +221,20 @@ class NuScenesSource:
 
     # ----------------------------------------------------------------------------------- sweeps
     def sweeps(self, scene: SceneRecord | str) -> list[LidarSweep]:
-        """Every LIDAR_TOP scan of a scene from its first to its last keyframe, in time order.
+        """Every LIDAR_TOP scan of a scene from its first keyframe on, in time order.
 
-        Keyframe scans are included (``is_key_frame``); sweeps before the first keyframe are not.
+        Keyframe scans are included (``is_key_frame``), and so are the sweeps after the last keyframe
+        (their ``sample_token`` is a sample of the scene); sweeps before the first keyframe are not.
         """
         rec = scene if isinstance(scene, SceneRecord) else self.scene(scene)
         first = self.nusc.get("sample", rec.sample_tokens[0])
-        last = self.nusc.get("sample", rec.sample_tokens[-1])
+        samples = set(rec.sample_tokens)
         sd = self.nusc.get("sample_data", first["data"]["LIDAR_TOP"])
-        last_token = last["data"]["LIDAR_TOP"]
         out = [self._sweep(sd)]
-        while sd["token"] != last_token and sd["next"]:
+        while sd["next"]:
             sd = self.nusc.get("sample_data", sd["next"])
+            if sd["sample_token"] not in samples:
+                break
             out.append(self._sweep(sd))
         return out
 

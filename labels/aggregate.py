@@ -88,6 +88,8 @@ class SceneAggregate:
         scan_origins: ``(S, 3)`` float32 scene frame: sensor position of every usable scan.
         labelled_points: ``(L, 3)`` float32 scene frame: static points of keyframe scans.
         labelled_classes: ``(L,)`` uint8 occupancy id per labelled point (255 where lidarseg is missing).
+        labelled_keyframe: ``(L,)`` int32 index (in ``keyframes``) of the keyframe scan of each
+            labelled point.
         objects: instance token -> :class:`ObjectCloud` (instances with at least one point).
         keyframes: every keyframe of the scene with its boxes, in time order.
         num_scans: scans read successfully (of ``num_scans_total``).
@@ -106,6 +108,7 @@ class SceneAggregate:
     scan_origins: np.ndarray
     labelled_points: np.ndarray
     labelled_classes: np.ndarray
+    labelled_keyframe: np.ndarray
     objects: dict
     keyframes: tuple
     num_scans: int
@@ -229,6 +232,7 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
     origin_sweep: list[int] = []  # sweep index of each usable scan
     cells: list[GroundCells | None] = []
     class_parts: list[np.ndarray] = []
+    kf_parts: list[np.ndarray] = []
     obj_points: dict[str, list[np.ndarray]] = {}
     obj_origins: dict[str, list[np.ndarray]] = {}
     has_lidarseg = any(kb.keyframe.lidarseg_path is not None for kb in kf_boxes)
@@ -288,6 +292,7 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
                 labelled_parts.append(static_scene)
                 labelled_sweep.append(j)
                 class_parts.append(classes[keep][static])
+                kf_parts.append(np.full(len(static_scene), kf_index, np.int32))
             prev_kf = kf_boxes[kf_index]
 
     poses = np.array([sw.global_from_ego for sw in sweeps]).reshape(-1, 4, 4)
@@ -329,6 +334,7 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
         scan_origins=np.asarray(scan_origins, np.float32).reshape(-1, 3),
         labelled_points=cat(labelled_parts, (0, 3), np.float32),
         labelled_classes=cat(class_parts, (0,), np.uint8),
+        labelled_keyframe=cat(kf_parts, (0,), np.int32),
         objects=objects, keyframes=tuple(kf_boxes), num_scans=num_scans, num_scans_total=len(sweeps),
         has_lidarseg=has_lidarseg, problems=tuple(problems), heights=heights)
 
@@ -343,14 +349,14 @@ def _keyframe_classes(src: NuScenesSource, kf: Keyframe, num_points: int, scene_
     if kf.lidarseg_path is None:
         if scene_has_lidarseg:
             problems.append(Problem("missing_lidarseg", "keyframe has no lidarseg record while other keyframes "
-                                    "of its scene have one: its static points label voxels as occupied, "
-                                    "class unknown (255)", None, kf.token, "degraded"))
+                                    "of its scene have one: its static points label its own voxels as "
+                                    "occupied, class unknown (255)", None, kf.token, "degraded"))
         return np.full(num_points, OCC_UNKNOWN, np.uint8)
     try:
         seg = src.lidarseg(kf, num_points)
     except DataError as err:
-        problems.append(Problem(err.kind, err.message + ": its static points label voxels as occupied, "
-                                "class unknown (255)", err.path, kf.token, "degraded"))
+        problems.append(Problem(err.kind, err.message + ": its static points label its own voxels as "
+                                "occupied, class unknown (255)", err.path, kf.token, "degraded"))
         return np.full(num_points, OCC_UNKNOWN, np.uint8)
     return lidarseg_to_occ(seg)
 

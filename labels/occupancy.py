@@ -77,7 +77,8 @@ def label_keyframe_detail(surface: KeyframeSurface, static: StaticLabels, config
         centres = transform_points(invert_transform(grid_from_ego), centres)
     reach = semantic_reach(centres, config.semantic_max_distance, config.semantic_reach_per_metre)
     classes, dist = nearest_labels_and_distance(centres, surface.ego_from_scene, static, surface.object_points,
-                                                surface.object_classes, reach, config.semantic_max_distance)
+                                                surface.object_classes, reach, config.semantic_max_distance,
+                                                surface.keyframe.keyframe.index)
     missing = ~np.isfinite(dist)
     travel = np.where(missing, np.nan, dist)
     if config.semantic_propagate:

@@ -10,7 +10,8 @@ Degradation rules (what happens to a sample; the problem is always named):
 
 - unreadable scan (missing, truncated, NaN): left out of the aggregation (``skipped_sweep``); the
   scene's keyframes are built from the other scans, including a keyframe whose own scan it is;
-- missing lidarseg of a keyframe: its static points label voxels "occupied, unknown" (255);
+- missing lidarseg of a keyframe: its static points label its own voxels "occupied, unknown" (255);
+  the other keyframes are labelled as if that scan had no labelled points;
 - a sample whose surface holds no point at all is skipped (no files, flags False);
 - a scene whose records cannot be read, or any unexpected error, skips the scene.
 """

@@ -10,8 +10,10 @@ voxels not connected to any labelled one stay 0 (ignore).
 
 Labelled points are
 
-- the static points of keyframe scans, with their lidarseg class (255, occupied-unknown, for a
-  keyframe whose lidarseg is missing), in the scene frame, one tree per scene;
+- the static points of keyframe scans, with their lidarseg class, in the scene frame, one tree per
+  scene; the static points of a keyframe whose lidarseg is missing (in a scene where others have
+  it) are class 255, occupied-unknown, and label that keyframe only (one tree of its own), so the
+  missing file does not spread 255 into its neighbours' labels;
 - the objects' accumulated points placed at a keyframe's boxes, with their box's class, one small
   tree per keyframe.
 
@@ -25,7 +27,7 @@ are 0. The sample's ``occupancy_semantics`` flag is then False ("partial").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -52,22 +54,31 @@ class StaticLabels:
         points: ``(L, 3)`` float32 scene frame.
         classes: ``(L,)`` uint8 occupancy id (255 unknown).
         tree: ``cKDTree`` over ``points`` (None when there are none).
+        own_unknown: keyframe index -> ``cKDTree`` over the scene-frame static points of that
+            keyframe's scan when its lidarseg is missing (class 255, used for that keyframe only).
     """
 
     points: np.ndarray
     classes: np.ndarray
     tree: object
+    own_unknown: dict = field(default_factory=dict)
 
 
 def static_labels(aggregate: SceneAggregate, config: OccConfig) -> StaticLabels:
     """The scene's labelled static points (see the module docstring for the no-lidarseg rule)."""
+    own: dict = {}
     if aggregate.has_lidarseg:
         pts, cls = aggregate.labelled_points, aggregate.labelled_classes
+        unknown = cls == OCC_UNKNOWN
+        for k in np.unique(aggregate.labelled_keyframe[unknown]):
+            sel = unknown & (aggregate.labelled_keyframe == k)
+            own[int(k)] = cKDTree(np.asarray(pts[sel], np.float64))
+        pts, cls = pts[~unknown], cls[~unknown]
     else:
         (pts,) = voxel_downsample(aggregate.static_points, config.static_downsample or _NO_LIDARSEG_CELL)
         cls = np.full(len(pts), OCC_UNKNOWN, np.uint8)
     tree = cKDTree(np.asarray(pts, np.float64), balanced_tree=False, compact_nodes=False) if len(pts) else None
-    return StaticLabels(np.asarray(pts, np.float32), np.asarray(cls, np.uint8), tree)
+    return StaticLabels(np.asarray(pts, np.float32), np.asarray(cls, np.uint8), tree, own)
 
 
 def _query(tree, classes: np.ndarray, queries: np.ndarray, cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,19 +113,27 @@ def nearest_labels(centres_ego: np.ndarray, ego_from_scene: np.ndarray, static: 
 
 def nearest_labels_and_distance(centres_ego: np.ndarray, ego_from_scene: np.ndarray, static: StaticLabels,
                                 object_points: np.ndarray, object_classes: np.ndarray,
-                                max_distance: float | np.ndarray,
-                                object_max_distance: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                                max_distance: float | np.ndarray, object_max_distance: float | None = None,
+                                keyframe: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`nearest_labels` and ``(M,)`` float64 the distance to the point taken (inf: none in reach).
 
     ``object_max_distance`` (None: ``max_distance``) caps the object points separately: they are
     dense in their boxes, so the reach that grows with range for the static map's far rings would
-    only let objects' classes spill onto their surroundings."""
+    only let objects' classes spill onto their surroundings. ``keyframe`` (its index in the scene)
+    adds that keyframe's own unknown-class points (:attr:`StaticLabels.own_unknown`)."""
     centres_ego = np.asarray(centres_ego, np.float64)
     cap = np.broadcast_to(np.asarray(max_distance, np.float64), (len(centres_ego),))
     obj_cap = cap if object_max_distance is None else np.full(len(centres_ego), float(object_max_distance))
     scene_from_ego = np.linalg.inv(ego_from_scene)
     d_static, c_static = _query(static.tree, static.classes, transform_points(scene_from_ego, centres_ego),
                                 cap)
+    own = static.own_unknown.get(keyframe) if keyframe is not None else None
+    if own is not None:
+        d_own, c_own = _query(own, np.full(own.n, OCC_UNKNOWN, np.uint8),
+                              transform_points(scene_from_ego, centres_ego), cap)
+        nearer = d_own < d_static
+        d_static = np.where(nearer, d_own, d_static)
+        c_static = np.where(nearer, c_own, c_static).astype(np.uint8)
     obj_tree = cKDTree(np.asarray(object_points, np.float64)) if len(object_points) else None
     d_obj, c_obj = _query(obj_tree, np.asarray(object_classes, np.uint8), centres_ego, obj_cap)
     take_obj = d_obj <= d_static

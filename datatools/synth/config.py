@@ -46,6 +46,8 @@ class SynthConfig:
         scenes: number of scenes.
         samples: keyframes (2 Hz samples) per scene.
         sweeps_per_keyframe: LiDAR sweeps between consecutive keyframes (nuScenes: 9, i.e. 20 Hz).
+        trailing_sweeps: sweeps after the scene's last keyframe (nuScenes records some; at most
+            ``sweeps_per_keyframe``); their ``sample_token`` is the last sample's.
         seed: everything (world, agents, noise, tokens) is a deterministic function of it.
         image_size: camera ``(width, height)`` pixels; intrinsics are scaled from 1600 x 900 ones.
         cameras: render the six camera images (off only for LiDAR-only experiments).
@@ -68,6 +70,7 @@ class SynthConfig:
     scenes: int = 2
     samples: int = 6
     sweeps_per_keyframe: int = 9
+    trailing_sweeps: int = 0
     seed: int = 0
     image_size: tuple[int, int] = (400, 225)
     cameras: bool = True
@@ -90,6 +93,8 @@ class SynthConfig:
             raise ValueError(f"samples (keyframes per scene) must be >= 2, got {self.samples}")
         if self.sweeps_per_keyframe < 0:
             raise ValueError(f"sweeps_per_keyframe must be >= 0, got {self.sweeps_per_keyframe}")
+        if not 0 <= self.trailing_sweeps <= self.sweeps_per_keyframe:
+            raise ValueError(f"trailing_sweeps must be in 0..sweeps_per_keyframe, got {self.trailing_sweeps}")
         w, h = self.image_size
         if w < 16 or h < 16:
             raise ValueError(f"image_size must be at least 16 x 16, got {w} x {h}")
@@ -117,7 +122,7 @@ class SynthConfig:
     @property
     def scans_per_scene(self) -> int:
         """LiDAR scans per scene: keyframes plus the sweeps between them."""
-        return self.samples + (self.samples - 1) * self.sweeps_per_keyframe
+        return self.samples + (self.samples - 1) * self.sweeps_per_keyframe + self.trailing_sweeps
 
     def is_turn_scene(self, index: int) -> bool:
         return index in self.turn_scenes if self.turn_scenes is not None else index % 2 == 1

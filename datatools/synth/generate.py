@@ -184,8 +184,8 @@ def _write_scene(world: World, scene: SceneWorld, tables: NuScenesTables, sensor
     cam_tokens = {c.channel: [tok(f"sample_data/{name}/{c.channel}/{k}") for k in range(scene.samples)]
                   for c in CAMERAS}
     for j, ts in enumerate(scan_ts):
-        key = j % m == 0
-        k = j // m + (0 if key else 1)
+        key = j % m == 0 and j // m < scene.samples
+        k = min(j // m + (0 if key else 1), scene.samples - 1)  # trailing sweeps: the last sample
         sc = key_scans.pop(j) if key else scan(world, scene, int(ts), _scan_rng(seed, scene, j))
         folder = "samples" if key else "sweeps"
         filename = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{int(ts)}.pcd.bin"

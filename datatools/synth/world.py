@@ -44,6 +44,7 @@ class SceneWorld:
         start_us: timestamp of the first keyframe, microseconds.
         samples: number of keyframes.
         sweeps_per_keyframe: LiDAR sweeps between keyframes.
+        trailing_sweeps: sweeps after the last keyframe.
         path: the ego's drive, town frame.
         turn: +1 left, -1 right, 0 straight.
         lidarseg: whether the scene is written with lidarseg.
@@ -60,6 +61,7 @@ class SceneWorld:
     turn: int
     lidarseg: bool
     agents: tuple[Agent, ...]
+    trailing_sweeps: int = 0
 
     @property
     def duration(self) -> float:
@@ -75,7 +77,7 @@ class SceneWorld:
         offsets = np.arange(m, dtype=np.int64) * KEYFRAME_INTERVAL_US // m
         keys = self.keyframe_timestamps()
         between = (keys[:-1, None] + offsets[None]).reshape(-1)
-        return np.concatenate([between, keys[-1:]])
+        return np.concatenate([between, keys[-1] + offsets[:self.trailing_sweeps + 1]])
 
     def seconds(self, timestamp_us: int | np.ndarray) -> np.ndarray:
         return (np.asarray(timestamp_us, np.int64) - self.start_us) * 1e-6
@@ -289,5 +291,6 @@ def build_world(config: SynthConfig) -> World:
         scenes.append(SceneWorld(index=i, name=name, token=make_token(config.seed, f"scene/{name}"),
                                  start_us=_FIRST_TIMESTAMP_US + i * SCENE_SPACING_US, samples=config.samples,
                                  sweeps_per_keyframe=config.sweeps_per_keyframe, path=path, turn=turn,
-                                 lidarseg=config.scene_has_lidarseg(i), agents=agents))
+                                 lidarseg=config.scene_has_lidarseg(i), agents=agents,
+                                 trailing_sweeps=config.trailing_sweeps))
     return World(config, town, structures, tuple(scenes))
