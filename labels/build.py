@@ -26,6 +26,7 @@ from labels.config import OccConfig
 from labels.executors import EXECUTORS, run_inline, run_process_pool, run_ray
 from labels.export_surroundocc import EXPORT_NAME
 from labels.manifest import code_version, manifest_dict, read_scene_record, write_manifest
+from labels.resume import source_key, store_lock
 from labels.scene_task import EXPORTS, SceneResult, SceneTask, build_key, register_source
 
 __all__ = ["BuildSummary", "build_occ", "default_workers"]
@@ -163,7 +164,8 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
     Returns:
         The :class:`BuildSummary`; ``out/manifest.json`` is written.
     Raises:
-        DataError: the dataset cannot be opened, or a requested scene or split does not exist.
+        DataError: the dataset cannot be opened, a requested scene or split does not exist, or
+            another run is writing the store (:func:`labels.resume.store_lock`).
         ValueError: unknown executor or export.
     """
     t_start = time.perf_counter()
@@ -182,9 +184,19 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
     src = NuScenesSource(dataroot, version)
     register_source(src)
     records = _select(src, split, scenes)
-    out.mkdir(parents=True, exist_ok=True)
+    with store_lock(out):
+        return _build_locked(config, src, version, out, records, split, scenes, workers, executor, ray_address,
+                             strict, exports, keyframe_limit, extras, progress, t_start)
+
+
+def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Path, records: list,
+                  split: Optional[str], scenes: Optional[list[str]], workers: int, executor: str,
+                  ray_address: Optional[str], strict: bool, exports: tuple, keyframe_limit: Optional[int],
+                  extras: bool, progress: bool, t_start: float) -> BuildSummary:
+    """:func:`build_occ` once the store's lock is held."""
     _clean_root(out)
-    key = build_key(config, exports, keyframe_limit, extras)
+    source = source_key(src.dataroot, version)
+    key = build_key(config, exports, keyframe_limit, extras, source)
 
     results: dict[str, SceneResult] = {}
     tasks: list[SceneTask] = []
@@ -194,7 +206,7 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
             results[rec.name] = done
         else:
             tasks.append(SceneTask(str(src.dataroot), version, rec.name, str(out), config, exports, keyframe_limit,
-                                   extras))
+                                   extras, source))
     n_kf = {rec.name: min(len(rec), keyframe_limit or len(rec)) for rec in records}
     bar = tqdm(total=sum(n_kf[t.scene] for t in tasks), unit="keyframe", desc="build-occ",
                disable=not progress or not tasks, dynamic_ncols=True)

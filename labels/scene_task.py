@@ -92,6 +92,8 @@ class SceneTask:
         keyframe_limit: build only the first N keyframes (aggregation still reads every scan).
         extras: also build the extra label groups (:mod:`labels.extras`); off, only ``semantics``
             is written and their flags are False with a reason.
+        source_key: the fingerprint of the code and of the dataroot's tables
+            (:func:`labels.resume.source_key`), part of the build key.
     """
 
     dataroot: str
@@ -102,18 +104,21 @@ class SceneTask:
     exports: tuple = ()
     keyframe_limit: Optional[int] = None
     extras: bool = True
+    source_key: str = ""
 
 
-def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int], extras: bool = True) -> str:
+def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int], extras: bool = True,
+              source: str = "") -> str:
     """What a finished scene must match to be reused: the occupancy configuration's fingerprint, the
-    extra groups' configuration (or their absence), the exports and the keyframe limit."""
+    extra groups' configuration (or their absence), the exports, the keyframe limit and ``source``
+    (the code and dataroot fingerprint of :func:`labels.resume.source_key`)."""
     if extras:
         blob = json.dumps(extras_config(config).to_dict(), sort_keys=True, separators=(",", ":"))
         groups = hashlib.sha256(blob.encode()).hexdigest()[:16]
     else:
         groups = "no-extras"
     limit = keyframe_limit if keyframe_limit else "all"
-    return f"{config.fingerprint()}|{groups}|{','.join(sorted(exports))}|{limit}"
+    return f"{config.fingerprint()}|{groups}|{','.join(sorted(exports))}|{limit}|{source}"
 
 
 @dataclass(frozen=True)
@@ -268,7 +273,7 @@ def run_scene_task(task: SceneTask, on_keyframe: Optional[Callable[[], None]] = 
         The :class:`SceneResult`; never raises for bad input or internal errors of this scene.
     """
     t_start = time.perf_counter()
-    key = build_key(task.config, task.exports, task.keyframe_limit, task.extras)
+    key = build_key(task.config, task.exports, task.keyframe_limit, task.extras, task.source_key)
     scene_dir = Path(task.out) / task.scene
     remove_stale_temporaries(scene_dir)
     try:
@@ -287,7 +292,8 @@ def failed_result(task: SceneTask, problem: Problem, seconds: float = 0.0) -> Sc
     """The result of a scene that could not be built (nothing recorded: a re-run retries it)."""
     return SceneResult(task.scene, "", "failed", (), (problem,), SceneTiming(total=seconds),
                        peak_rss_mib=_peak_rss_mib(), build_key=build_key(task.config, task.exports,
-                                                                         task.keyframe_limit, task.extras))
+                                                                         task.keyframe_limit, task.extras,
+                                                                         task.source_key))
 
 
 def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,

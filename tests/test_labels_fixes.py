@@ -1,5 +1,6 @@
 """Small fixes of the label builder, each against a tiny synthetic world: a missing lidarseg file
-stays in its keyframe, the sweeps after the last keyframe are used."""
+stays in its keyframe, the sweeps after the last keyframe are used, a store built by other code or
+from other tables is rebuilt, and a second run is kept off a store being written."""
 
 from __future__ import annotations
 
@@ -9,12 +10,15 @@ import shutil
 import numpy as np
 import pytest
 
+from datatools.errors import DataError
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN
 from datatools.synth import SynthConfig, generate
 from labels.aggregate import aggregate_scene
+from labels.build import build_occ
 from labels.config import OccConfig
 from labels.occupancy import label_keyframe
+from labels.resume import code_fingerprint, store_lock
 from labels.semantics import static_labels
 from labels.surface import surfaces
 
@@ -61,3 +65,41 @@ def test_a_missing_lidarseg_file_affects_only_its_keyframe(tiny, tmp_path) -> No
                for s in surfaces(agg, FAST)}
     assert unknown[1] > 0
     assert unknown[0] == unknown[2] == unknown[3] == 0
+
+
+def _build(root, out):
+    return build_occ(FAST, root, VERSION, out, workers=1, keyframe_limit=1, extras=False, progress=False)
+
+
+@pytest.mark.slow
+def test_a_stale_store_is_rebuilt_after_a_code_or_table_change(tiny, tmp_path) -> None:
+    root = tmp_path / "root"
+    shutil.copytree(tiny, root, ignore=shutil.ignore_patterns("truth"))
+    out = tmp_path / "out"
+    assert [r.status for r in _build(root, out).scenes] == ["done"]
+    assert [r.status for r in _build(root, out).scenes] == ["reused"]
+    # a record written by other code: the same configuration, another code fingerprint
+    record = out / "synth-0000" / "scene.json"
+    doc = json.loads(record.read_text())
+    assert f"code:{code_fingerprint()}" in doc["build_key"]
+    doc["build_key"] = doc["build_key"].replace(f"code:{code_fingerprint()}", "code:0123456789abcdef")
+    record.write_text(json.dumps(doc))
+    assert [r.status for r in _build(root, out).scenes] == ["done"]
+    # another revision of the dataset's tables
+    table = root / VERSION / "scene.json"
+    scenes = json.loads(table.read_text())
+    scenes[0]["description"] += " (revised)"
+    table.write_text(json.dumps(scenes))
+    assert [r.status for r in _build(root, out).scenes] == ["done"]
+    assert [r.status for r in _build(root, out).scenes] == ["reused"]
+
+
+def test_a_second_run_is_kept_off_a_store_being_written(tiny, tmp_path) -> None:
+    out = tmp_path / "out"
+    with store_lock(out):
+        with pytest.raises(DataError, match="another build-occ run") as err:
+            _build(tiny, out)
+        assert err.value.kind == "store_locked"
+    assert not (out / "synth-0000").exists()  # the refused run wrote nothing
+    with store_lock(out):  # released by the refused run as well
+        pass
