@@ -19,7 +19,8 @@ import sys
 
 import numpy as np
 
-__all__ = ["voxel_downsample", "estimate_normals", "poisson_vertices", "depth_for_cell", "MIN_POISSON_POINTS"]
+__all__ = ["voxel_downsample", "estimate_normals", "poisson_vertices", "depth_for_cell", "ownership_margin",
+           "MIN_POISSON_POINTS"]
 
 MIN_POISSON_POINTS = 16
 """Below this many points Poisson is not attempted; the points themselves are returned."""
@@ -165,6 +166,12 @@ def poisson_vertices(points: np.ndarray, normals: np.ndarray, depth: int, densit
     return vertices[density_trim(densities, density_quantile)]
 
 
+def ownership_margin(cell: float) -> float:
+    """Metres a cloud's bounding box is grown to claim the vertices of :func:`poisson_vertices_many`:
+    a quarter of the lattice gap, so grown boxes of neighbours stay apart by half the gap."""
+    return 2.0 * cell + 0.5
+
+
 def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: float, density_quantile: float,
                           threads: int = 1, max_depth: int = 12) -> list[np.ndarray]:
     """Poisson surfaces of many small clouds (e.g. objects in their own frames) in one reconstruction.
@@ -172,8 +179,11 @@ def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: flo
     Each Poisson call costs about a quarter of a second before it looks at a single point, which
     dominates for objects of a few thousand points. The clouds are laid out side by side on a square
     lattice whose pitch leaves empty space between them, meshed together, and the vertices are split
-    back by lattice cell and trimmed per cloud (each cloud's own density quantile), so the result is
-    what separate reconstructions at the same cell size would give, up to Poisson's global solve.
+    back by ownership: a vertex belongs to the cloud whose bounding box, grown by
+    :func:`ownership_margin`, holds it (the grown boxes never overlap); vertices in no such box (the
+    closing surfaces Poisson inflates between clouds) belong to none and are dropped. Each cloud's
+    vertices are then trimmed by its own density quantile, so the result is what separate
+    reconstructions at the same cell size would give, up to Poisson's global solve.
 
     Args:
         clouds: ``(points (N_i, 3), normals (N_i, 3))`` per cloud, each in its own frame, metres.
@@ -191,7 +201,7 @@ def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: flo
         return out
     lows = {i: np.asarray(clouds[i][0], np.float64).min(axis=0) for i in todo}
     extent = max(float(np.ptp(np.asarray(clouds[i][0], np.float64), axis=0).max()) for i in todo)
-    gap = 8.0 * cell + 2.0  # wide enough that the surfaces of neighbours do not touch
+    gap = 4.0 * ownership_margin(cell)  # 8 cells + 2 m: wide enough that the surfaces of neighbours do not touch
     pitch = extent + gap
     cols = int(np.ceil(np.sqrt(len(todo))))
     offsets = {i: np.array([(k % cols) * pitch, (k // cols) * pitch, 0.0]) - lows[i] for k, i in enumerate(todo)}
@@ -207,10 +217,11 @@ def poisson_vertices_many(clouds: list[tuple[np.ndarray, np.ndarray]], cell: flo
             pcd, depth=int(depth), n_threads=n_threads)
     vertices = np.asarray(mesh.vertices)
     densities = np.asarray(densities)
-    slot = np.floor((vertices[:, :2] + gap / 2) / pitch).astype(np.int64)
-    slot_id = slot[:, 1] * cols + slot[:, 0]
-    for k, i in enumerate(todo):
-        sel = slot_id == k
+    margin = ownership_margin(cell)
+    for i in todo:
+        p = np.asarray(clouds[i][0], np.float64) + offsets[i]
+        lo, hi = p.min(axis=0) - margin, p.max(axis=0) + margin
+        sel = np.all((vertices >= lo) & (vertices <= hi), axis=1)
         v, d = vertices[sel], densities[sel]
         if len(v) == 0:
             continue

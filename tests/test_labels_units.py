@@ -197,3 +197,26 @@ def test_default_grid_holds_surroundoccs_volume_in_the_ego_frame() -> None:
     assert DEFAULT_GRID.contains(np.array([[10.0, -20.0, 4.5]]))[0]
     road = DEFAULT_GRID.points_to_index(np.array([[0.0, 0.0, -0.2], [0.0, 0.0, 0.0], [0.0, 0.0, 0.2]]))
     assert len(set(road[:, 2])) == 1  # road returns +-0.2 m around z = 0 share one layer
+
+
+@pytest.mark.slow
+def test_lattice_vertices_belong_to_the_cloud_whose_box_holds_them() -> None:
+    """Clouds meshed side by side on one lattice: Poisson's closing balloons reach into the
+    neighbours' lattice cells, and those vertices must not be handed to the neighbours."""
+    from labels.densify import ownership_margin, poisson_vertices_many
+
+    rng = np.random.default_rng(0)
+
+    def cap(radius: float, n: int, z_min: float) -> tuple[np.ndarray, np.ndarray]:
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v = v[v[:, 2] > z_min]
+        return v * radius, v
+
+    big, small = cap(2.0, 6000, 0.6), cap(0.3, 800, -1.0)  # a shallow open cap balloons under it
+    clouds = [big, small, cap(1.0, 3000, 0.3), small, big]
+    margin = ownership_margin(0.2)
+    for (pts, _), v in zip(clouds, poisson_vertices_many(clouds, 0.2, 0.0)):
+        assert len(v)
+        lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+        assert np.all((v >= lo) & (v <= hi))
