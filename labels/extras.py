@@ -48,7 +48,13 @@ from labels.heights import SceneHeights
 from labels.problems import Problem
 from labels.trajectory import ego_trajectory
 from labels.vectormap import MapIndex, VectorMapConfig, vector_map
-from labels.visibility import CameraView, VisibilityConfig, camera_visibility, lidar_visibility
+from labels.visibility import (
+    AggregatedRays,
+    CameraView,
+    VisibilityConfig,
+    camera_visibility,
+    lidar_visibility,
+)
 
 __all__ = ["ExtrasConfig", "ExtrasTiming", "KeyframeExtras", "SceneExtras", "OCCUPANCY_FLAGS", "EXTRA_FLAGS",
            "EXTRA_FILES", "map_index", "extras_config"]
@@ -171,11 +177,14 @@ class SceneExtras:
             occupancy used it); applied to the scans' poses and the boxes, so that trajectories,
             agents, flow and future warps share the occupancy's frames. ``keyframes`` are expected
             with it applied already (``SceneAggregate.keyframes``). None: the poses as given.
+        lidar_rays: the scene's static returns with their scan origins, so that ``mask_lidar`` is
+            Occ3D's mask of the aggregated cloud; None: the keyframe's own scan only.
     """
 
     def __init__(self, src: NuScenesSource, keyframes: Sequence[Keyframe],
                  semantics: Sequence[Optional[np.ndarray]], grid: GridSpec,
-                 config: ExtrasConfig = ExtrasConfig(), heights: Optional[SceneHeights] = None) -> None:
+                 config: ExtrasConfig = ExtrasConfig(), heights: Optional[SceneHeights] = None,
+                 lidar_rays: Optional[AggregatedRays] = None) -> None:
         if len(semantics) != len(keyframes):
             raise ValueError(f"{len(semantics)} occupancy grids for {len(keyframes)} keyframes")
         self.src = src
@@ -184,6 +193,7 @@ class SceneExtras:
         self.grid = grid
         self.config = config
         self.problems: list[Problem] = []
+        self.lidar_rays = lidar_rays
         self.annotations = [src.annotations(kf.lidar, "global") for kf in self.keyframes]
         self.annotated = any(len(a) for a in self.annotations)
         scene_name = self.keyframes[0].scene_name if self.keyframes else ""
@@ -300,7 +310,14 @@ class SceneExtras:
         pts = self.src.load_points(kf.lidar, "lidar")[:, :3]
         own = np.all(np.abs(pts) <= np.asarray(self.config.ego_half_extent), axis=1)
         pts_ego = transform_points(kf.ego_from_lidar, pts[~own])
-        return lidar_visibility(pts_ego, kf.ego_from_lidar[:3, 3], self.grid, self.config.visibility)
+        mask = lidar_visibility(pts_ego, kf.ego_from_lidar[:3, 3], self.grid, self.config.visibility)
+        if self.lidar_rays is not None and len(self.lidar_rays.points):
+            ego_from_scene = kf.ego_from_global @ np.linalg.inv(self.lidar_rays.scene_from_global)
+            p = transform_points(ego_from_scene, self.lidar_rays.points)
+            o = transform_points(ego_from_scene, self.lidar_rays.origins)
+            seen = self.grid.contains(p) | self.grid.contains(o)  # rays with an end in the grid
+            mask |= lidar_visibility(p[seen], o[seen], self.grid, self.config.visibility)
+        return mask
 
     def _flow(self, index: int, sem: np.ndarray) -> tuple[Optional[np.ndarray], str]:
         kf = self.keyframes[index]

@@ -42,6 +42,7 @@ from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
 from labels.aggregate import aggregate_scene
 from labels.config import OccConfig
+from labels.densify import voxel_downsample
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
 from labels.extras import (
     EXTRA_FILES,
@@ -55,6 +56,7 @@ from labels.occupancy import label_keyframe
 from labels.problems import Problem
 from labels.semantics import static_labels
 from labels.surface import surfaces
+from labels.visibility import AggregatedRays
 
 __all__ = ["SceneTask", "SampleResult", "SceneTiming", "SceneResult", "run_scene_task", "build_key",
            "failed_result", "register_source", "SCENE_RECORD", "LABELS_FILE", "EXPORTS"]
@@ -342,8 +344,14 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
     t2 = time.perf_counter()
     grids = {kf.token: semantics for kf, semantics, _ in built}
     scene_kfs = [kb.keyframe for kb in agg.keyframes]
-    scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
-                               extras_config(config), agg.heights) if task.extras else None
+    scene_extras = None
+    if task.extras:
+        ex_config = extras_config(config)
+        static_pts, static_scan = voxel_downsample(agg.static_points, ex_config.visibility.aggregate_cell,
+                                                   agg.static_scan)
+        rays = AggregatedRays(static_pts, agg.scan_origins[static_scan], agg.scene_from_global)
+        scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
+                                   ex_config, agg.heights, rays)
     if scene_extras is not None:
         problems.extend(scene_extras.problems)
     t_extras += time.perf_counter() - t2

@@ -12,9 +12,13 @@ is computed at once with ``np.repeat``; no per-ray loop.
 
 Definitions (all in the keyframe's ego frame, on the label grid ``[x, y, z]``):
 
-- ``mask_lidar``: 1 where a voxel is traversed by a LiDAR ray from the sensor origin to a return
-  (observed free) or holds a return (observed occupied) — the Occ3D definition. Rays are clipped to
-  the grid; a return outside the grid still marks the voxels its ray crosses inside it.
+- ``mask_lidar``: 1 where a voxel is traversed by a LiDAR ray from its sensor origin to a return
+  (observed free) or holds a return (observed occupied) — the Occ3D definition, over the
+  *aggregated* cloud: the keyframe's own scan, and the scene's static points of every scan, each
+  ray from the origin of the scan that saw it (:class:`AggregatedRays`, thinned to one ray per
+  ``aggregate_cell``). Rays are clipped to the grid; a return outside the grid still marks the
+  voxels its ray crosses inside it. :func:`lidar_visibility` with one origin and one scan is the
+  keyframe-only mask.
 - ``mask_camera``: 1 where a voxel is crossed by a camera ray before or at the first occupied voxel
   on that ray, for at least one camera. Rays go from the camera centre through a lattice of image
   points (see :func:`camera_pixel_stride` for the density that guarantees every unoccluded voxel of
@@ -30,7 +34,7 @@ import numpy as np
 
 from datatools.grid import GridSpec
 
-__all__ = ["RayVoxels", "traverse_rays", "lidar_visibility", "CameraView", "camera_pixel_stride", "frustum_max_range",
+__all__ = ["RayVoxels", "traverse_rays", "lidar_visibility", "AggregatedRays", "CameraView", "camera_pixel_stride", "frustum_max_range",
            "camera_rays", "camera_visibility", "VisibilityConfig"]
 
 
@@ -45,9 +49,12 @@ class VisibilityConfig:
             the visible part of each ray (the result does not depend on the bands).
         camera_stride_px: pixel spacing of camera rays; None derives it per camera from
             :func:`camera_pixel_stride` (the spacing that hits every unoccluded voxel).
+        aggregate_cell: the scene's static points are averaged on cells of this size (metres) for
+            ``mask_lidar``, one ray per cell from the origin of its first point's scan.
     """
 
     ray_chunk: int = 60_000
+    aggregate_cell: float = 0.5
     camera_bands: tuple[float, ...] = (6.0, 15.0, 30.0)
     camera_stride_px: float | None = None
 
@@ -221,26 +228,45 @@ def _crossing_blocks(rays: _Rays, sel: np.ndarray, t_start: np.ndarray | float, 
     return keep, blocks
 
 
+@dataclass(frozen=True)
+class AggregatedRays:
+    """The scene's static LiDAR returns with the sensor origin of each, for the aggregated mask.
+
+    Attributes:
+        points: ``(N, 3)`` float32 returns, scene frame (``scene_from_global``), metres.
+        origins: ``(N, 3)`` float32 the origin of the scan that saw each, same frame.
+        scene_from_global: ``(4, 4)`` the scene frame (with the poses the labels used).
+    """
+
+    points: np.ndarray
+    origins: np.ndarray
+    scene_from_global: np.ndarray
+
+
 def lidar_visibility(points: np.ndarray, origin: np.ndarray, grid: GridSpec,
                      config: VisibilityConfig = VisibilityConfig()) -> np.ndarray:
-    """Occ3D's LiDAR mask: voxels traversed by a ray from ``origin`` to a return, or holding one.
+    """Occ3D's LiDAR mask: voxels traversed by a ray from its origin to a return, or holding one.
 
     Args:
         points: ``(N, 3+)`` returns, metres, grid frame (the keyframe's ego frame).
-        origin: ``(3,)`` sensor origin, metres, same frame.
+        origin: ``(3,)`` one sensor origin for all, or ``(N, 3)`` one per return, metres, same frame.
         grid: the label grid.
         config: chunk size.
     Returns:
         ``grid.shape`` uint8, 1 observed (free or occupied), 0 unobserved.
     """
     pts = np.asarray(points, np.float64)[:, :3]
-    origin = np.asarray(origin, np.float64).reshape(3)
+    origins = np.asarray(origin, np.float64)
+    per_ray = origins.ndim == 2
+    if per_ray and origins.shape != pts.shape:
+        raise ValueError(f"lidar_visibility: {len(origins)} origins for {len(pts)} returns")
     mask = np.zeros(grid.num_voxels, np.uint8)
     for s in range(0, len(pts), config.ray_chunk):
         # Direction = return - origin, t in [0, 1]: the ray ends exactly at the return, so the
         # return's voxel (if inside the grid) is the last one listed.
-        d = pts[s:s + config.ray_chunk] - origin
-        rays = _Rays.build(origin, d, grid)
+        o = origins[s:s + config.ray_chunk] if per_ray else origins.reshape(3)
+        d = pts[s:s + config.ray_chunk] - o
+        rays = _Rays.build(o, d, grid)
         _, blocks = _crossing_blocks(rays, np.arange(rays.n), 0.0, 1.0, grid)
         for b in blocks:
             mask[b.voxel] = 1

@@ -232,3 +232,45 @@ def test_frustum_range_bounds_every_voxel_in_view():
         inside = (uv[:, 0] >= 0) & (uv[:, 0] <= view.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= view.height)
         farthest = np.linalg.norm(pc[front][inside], axis=1).max()
         assert farthest <= r <= farthest + 1.0  # tight: within a voxel diagonal or so
+
+
+def test_lidar_mask_casts_each_return_from_its_own_scan_origin():
+    """Occ3D's mask over an aggregated cloud: a return seen from another scan marks the voxels along
+    that scan's ray, not along a ray from the keyframe's sensor."""
+    target = np.array([[4.2, 0.1, -0.2]])
+    here, there = np.array([-4.2, 0.3, -0.1]), np.array([4.0, 3.6, -0.3])
+    from_there = lidar_visibility(target, there[None], SMALL)
+    from_here = lidar_visibility(target, here, SMALL)
+    both = lidar_visibility(np.concatenate([target, target]), np.stack([here, there]), SMALL)
+    iy = SMALL.points_to_index(np.array([[4.1, 2.0, -0.2], [0.0, 0.2, -0.2]]))
+    assert from_there[tuple(iy[0])] == 1 and from_there[tuple(iy[1])] == 0  # along x = 4.1 only
+    assert from_here[tuple(iy[0])] == 0 and from_here[tuple(iy[1])] == 1  # along y = 0.2 only
+    np.testing.assert_array_equal(both, from_here | from_there)
+    with pytest.raises(ValueError, match="origins"):
+        lidar_visibility(target, np.stack([here, there]), SMALL)
+
+
+@pytest.mark.slow
+def test_aggregated_lidar_mask_observes_more_of_a_real_scene(realdata_dir):
+    """On the real sequence the aggregated mask holds the keyframe-only one and sees far more of
+    the content beyond 25 m, which one scan's rings leave mostly unobserved."""
+    from datatools.nuscenes_source import NuScenesSource
+    from labels.aggregate import aggregate_scene
+    from labels.config import OccConfig
+    from labels.densify import voxel_downsample
+    from labels.extras import SceneExtras, extras_config
+    from labels.visibility import AggregatedRays
+
+    src = NuScenesSource(realdata_dir / "nuscenes-sequence", "v1.0-mini")
+    cfg = OccConfig()
+    agg = aggregate_scene(src, src.scenes()[0], cfg)
+    kfs = [kb.keyframe for kb in agg.keyframes]
+    ex = extras_config(cfg)
+    pts, scan = voxel_downsample(agg.static_points, ex.visibility.aggregate_cell, agg.static_scan)
+    rays = AggregatedRays(pts, agg.scan_origins[scan], agg.scene_from_global)
+    single = SceneExtras(src, kfs, [None] * len(kfs), cfg.grid, ex, agg.heights)._mask_lidar(kfs[5])
+    merged = SceneExtras(src, kfs, [None] * len(kfs), cfg.grid, ex, agg.heights, rays)._mask_lidar(kfs[5])
+    assert np.all(merged >= single)
+    centres = cfg.grid.voxel_centers()
+    far = np.hypot(centres[..., 0], centres[..., 1]) > 25.0
+    assert merged[far].mean() > 2.0 * single[far].mean()
