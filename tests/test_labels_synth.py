@@ -23,6 +23,7 @@ from labels.baseline import single_frame_labels
 from labels.build import build_occ
 from labels.config import OccConfig
 from labels.quality import QualityCounts, count_labels
+from labels.resume import LOCK_NAME
 
 REPO = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-synth"
@@ -34,9 +35,10 @@ FAST = OccConfig(**FAST_FIELDS)
 
 
 def _label_files(out: Path) -> dict[str, bytes]:
-    """Every label file of a store (not the manifest or scene records, whose timing differs)."""
+    """Every label file of a store (not the manifest or scene records, whose timing differs, nor the
+    store's lock)."""
     return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
-            if p.is_file() and p.name not in ("manifest.json", "scene.json")}
+            if p.is_file() and p.name not in ("manifest.json", "scene.json", LOCK_NAME)}
 
 
 def _without_timing(obj):
