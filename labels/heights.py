@@ -54,6 +54,13 @@ class HeightConfig:
     ground_reach: float = 25.0
     min_cells: int = 30
 
+    def __post_init__(self) -> None:
+        for name in ("cell", "ground_band", "ground_reach"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"HeightConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.min_cells < 1:
+            raise ValueError(f"HeightConfig.min_cells must be >= 1, got {self.min_cells}")
+
 
 @dataclass(frozen=True)
 class GroundCells:

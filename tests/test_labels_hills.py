@@ -13,7 +13,7 @@ from datatools.nuscenes_source import NuScenesSource
 from datatools.synth import SynthConfig, generate
 from labels.aggregate import aggregate_scene
 from labels.config import OccConfig
-from labels.heights import HeightConfig, pitch_step
+from labels.heights import HeightConfig, ground_cells, pitch_step, recover_heights
 from labels.occupancy import label_keyframe
 from labels.quality import QualityCounts, count_labels
 from labels.semantics import static_labels
@@ -126,3 +126,35 @@ def test_real_sequence_road_in_one_or_two_layers(realdata_dir) -> None:
     static = static_labels(agg, config)
     grids = [label_keyframe(s, static, config) for s in surfaces(agg, config, agg.keyframes[::5])]
     assert _thick_road_share(grids) < 0.05
+
+
+def _pitched(x: float, pitch: float) -> np.ndarray:
+    """Recorded pose at ``x`` along global x: rotation pitched nose-up by ``pitch``, z = 0."""
+    pose = np.eye(4)
+    c, s = np.cos(pitch), np.sin(pitch)
+    pose[:3, :3] = [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]
+    pose[0, 3] = x
+    return pose
+
+
+def test_ground_registration_reads_the_road_not_a_braking_pitch() -> None:
+    """A straight 3 degree climb; at some scans the body pitches a further degree (braking or
+    accelerating). Registering the ground recovers the true heights; integrating the pitch would
+    take the body's pitch for grade."""
+    grade, extra = np.deg2rad(3.0), np.deg2rad(1.0)
+    xs = np.arange(0.0, 20.0, 0.5)
+    body = np.where((np.arange(len(xs)) // 8) % 2 == 1, extra, 0.0)
+    poses = np.array([_pitched(x, grade + b) for x, b in zip(xs, body)])
+    true_z = xs * np.tan(grade)
+    rng = np.random.default_rng(0)
+    cells = []
+    for x, z in zip(xs, true_z):
+        gx, gy = rng.uniform(-20, 20, 4000) + x, rng.uniform(-20, 20, 4000)
+        pts = np.stack([gx, gy, gx * np.tan(grade) - z + rng.normal(0, 0.01, 4000)], axis=1)  # as recorded
+        cells.append(ground_cells(pts, poses[len(cells)], HeightConfig()))
+    times = (np.arange(len(xs)) * 50_000).astype(np.int64)
+    registered = recover_heights(poses, times, cells, HeightConfig())
+    integrated = recover_heights(poses, times, [None] * len(xs), HeightConfig())
+    assert registered.registered[1:].all() and not integrated.registered.any()
+    np.testing.assert_allclose(registered.dz, true_z, atol=0.02)
+    assert np.abs(integrated.dz - true_z).max() > 0.1
