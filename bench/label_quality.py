@@ -18,7 +18,9 @@ give only the label-side figures.
 
 Besides the scores, every row has ``road_thick``: the share of the (x, y) columns holding
 driveable surface whose road spans three or more z layers (one or two is a road surface; more is
-the same road at several heights), ``no_class``: the share of occupied voxels without a class (0),
+the same road at several heights), ``class_0``: the share of occupied voxels of class 0 (a
+lidarseg noise point's class, or no class), ``no_class`` (the two modes): the share no label
+reached,
 ``bands``: IoU and mIoU per horizontal range band from the ego, and (for the two modes) ``travel``:
 per class the median and 95th percentile of how far labels travelled to the voxels (metres, see
 :class:`labels.occupancy.KeyframeLabels`) and the share labelled along the surface.
@@ -84,7 +86,8 @@ class _Tally:
     def __init__(self) -> None:
         self.counts = QualityCounts.zero()
         self.bands = [QualityCounts.zero() for _ in BANDS]
-        self.thick = self.road_cols = self.no_class = self.occupied = 0
+        self.thick = self.road_cols = self.class0 = self.unreached = self.occupied = 0
+        self.detailed = False
         self.travel: dict[int, list] = {}
         self.propagated: dict[int, list] = {}
 
@@ -92,8 +95,11 @@ class _Tally:
         n = (pred == DRIVEABLE).sum(axis=2)
         self.thick += int((n >= 3).sum())
         self.road_cols += int((n > 0).sum())
-        self.no_class += int((pred == 0).sum())
+        self.class0 += int((pred == 0).sum())
         self.occupied += int((pred != 17).sum())
+        if detail is not None:
+            self.detailed = True
+            self.unreached += int(((detail.classes == 0) & np.isnan(detail.travel)).sum())
         if truth is not None:
             self.counts = self.counts + count_labels(pred, truth)
             self.bands = [b + count_labels(pred, truth, m) for b, m in zip(self.bands, band_masks)]
@@ -105,7 +111,9 @@ class _Tally:
 
     def row(self, scored: bool) -> dict:
         out = {"road_thick": round(self.thick / max(self.road_cols, 1), 4),
-               "no_class": round(self.no_class / max(self.occupied, 1), 4)}
+               "class_0": round(self.class0 / max(self.occupied, 1), 4)}
+        if self.detailed:
+            out["no_class"] = round(self.unreached / max(self.occupied, 1), 4)
         if scored:
             out.update(self.counts.score().to_dict())
             out["bands"] = {f"{int(lo)}-{int(hi)}m": {k: v for k, v in b.score().to_dict().items()

@@ -2,6 +2,9 @@
 
 - ``real_keyframe``: the real nuScenes keyframe (34,720 LiDAR points, six 1600x900 cameras), its
   occupancy built by ``build-occ``; LiDAR and camera mask timed ``--repeats`` times.
+- ``real_sequence``: the real 11-keyframe sequence aggregated by ``build-occ``'s default mode; the
+  LiDAR mask of every keyframe from its own scan only and from the aggregated cloud (every scan's
+  static returns, each from its own origin), with the share of voxels observed (all, beyond 25 m).
 - ``synthetic``: every keyframe of a small synthetic world (6 keyframes, six 400x225 cameras),
   with its analytic occupancy; every group of :class:`labels.extras.SceneExtras` timed.
 
@@ -68,6 +71,35 @@ def real_keyframe(repeats: int, work: Path) -> dict:
             "mask_camera_voxels": int(cam.sum()), "mask_lidar": t_lidar, "mask_camera": t_cam}
 
 
+def real_sequence() -> dict:
+    from labels.aggregate import aggregate_scene
+    from labels.config import OccConfig
+    from labels.densify import voxel_downsample
+    from labels.extras import extras_config
+    from labels.visibility import AggregatedRays
+
+    root = REALDATA / "nuscenes-sequence"
+    if not root.is_dir():
+        return {"skipped": f"real data not found at {root}"}
+    src = NuScenesSource(root, "v1.0-mini")
+    cfg = OccConfig()
+    agg = aggregate_scene(src, src.scenes()[0], cfg)
+    kfs = [kb.keyframe for kb in agg.keyframes]
+    ex = extras_config(cfg)
+    pts, scan = voxel_downsample(agg.static_points, ex.visibility.aggregate_cell, agg.static_scan)
+    rays = AggregatedRays(pts, agg.scan_origins[scan], agg.scene_from_global)
+    centres = cfg.grid.voxel_centers()
+    far = np.hypot(centres[..., 0], centres[..., 1]) > 25.0
+    out = {"keyframes": len(kfs), "aggregated_rays": int(len(pts))}
+    for name, r in (("keyframe_only", None), ("aggregated", rays)):
+        extras = SceneExtras(src, kfs, [None] * len(kfs), cfg.grid, ex, agg.heights, r)
+        masks, timing = _timed(lambda extras=extras: [extras._mask_lidar(k) for k in kfs], 1)
+        out[name] = {"cpu_s_per_keyframe": round(timing["cpu_s_median"] / len(kfs), 4),
+                     "observed": round(float(np.mean([m.mean() for m in masks])), 4),
+                     "observed_beyond_25m": round(float(np.mean([m[far].mean() for m in masks])), 4)}
+    return out
+
+
 def synthetic(root: Path | None, work: Path) -> dict:
     if root is None:
         from datatools.synth import SynthConfig, generate
@@ -101,7 +133,8 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        out = {"real_keyframe": real_keyframe(args.repeats, work), "synthetic": synthetic(args.synth_root, work)}
+        out = {"real_keyframe": real_keyframe(args.repeats, work), "real_sequence": real_sequence(),
+               "synthetic": synthetic(args.synth_root, work)}
     print(json.dumps(out, indent=2))
 
 
