@@ -24,7 +24,9 @@ reached,
 ``bands``: IoU and mIoU per horizontal range band from the ego, and (for the two modes) ``travel``:
 per class the median and 95th percentile of how far labels travelled to the voxels (metres, see
 :class:`labels.occupancy.KeyframeLabels`) and the share labelled along the surface.
-``--no-heights`` builds the default mode with the poses as given (before the height recovery).
+``--no-heights`` builds the default mode with the poses as given (before the height recovery),
+``--capped-semantics`` with the former semantic rule (nearest labelled point within a fixed 1 m,
+nothing along the surface).
 A last line says whether the default mode is at least as good as the faithful one on IoU and mIoU.
 
 Run: ``.venv/bin/python bench/label_quality.py [--datasets small,hill,no_sweeps] [--nuscenes-sized DIR]
@@ -138,13 +140,16 @@ def _band_masks(grid) -> list[np.ndarray]:
     return [(r >= lo) & (r < hi) for lo, hi in BANDS]
 
 
-def _score(root: Path, stride: int, modes: list[str], version: str = VERSION, heights: bool = True) -> list[dict]:
+def _score(root: Path, stride: int, modes: list[str], version: str = VERSION, heights: bool = True,
+           capped: bool = False) -> list[dict]:
     """Score each mode (and the single-frame baseline) on every ``stride``-th keyframe of every scene."""
     src = NuScenesSource(root, version)
     tallies = {m: _Tally() for m in [*modes, "single_frame"]}
     seconds = {m: 0.0 for m in tallies}
     keyframes = 0
     base = OccConfig(heights=HeightConfig(recover=heights))
+    if capped:
+        base = dataclasses.replace(base, semantic_reach_per_metre=0.0, semantic_propagate=False)
     masks = _band_masks(base.grid)
     scored = False
     for scene in src.scenes():
@@ -185,6 +190,7 @@ def main() -> None:
     p.add_argument("--real", type=Path, default=None, help="a real nuScenes dataroot (no truth)")
     p.add_argument("--real-version", default="v1.0-mini")
     p.add_argument("--no-heights", action="store_true", help="default mode with the poses as given")
+    p.add_argument("--capped-semantics", action="store_true", help="the former fixed 1 m semantic cap")
     args = p.parse_args()
     modes = args.modes.split(",")
     runs = [(name, _dataroot(name, args.work), 1, VERSION) for name in args.datasets.split(",") if name]
@@ -194,7 +200,7 @@ def main() -> None:
         runs.append(("real", args.real, 1, args.real_version))
     verdict = []
     for name, root, stride, version in runs:
-        rows = _score(root, stride, modes, version, heights=not args.no_heights)
+        rows = _score(root, stride, modes, version, heights=not args.no_heights, capped=args.capped_semantics)
         for row in rows:
             print(json.dumps({"dataset": name, **row}), flush=True)
         by = {r["method"]: r for r in rows}
