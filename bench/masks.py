@@ -72,11 +72,9 @@ def real_keyframe(repeats: int, work: Path) -> dict:
 
 
 def real_sequence() -> dict:
-    from labels.aggregate import aggregate_scene
+    from labels.aggregate import aggregate_scene, static_rays
     from labels.config import OccConfig
-    from labels.densify import voxel_downsample
     from labels.extras import extras_config
-    from labels.visibility import AggregatedRays
 
     root = REALDATA / "nuscenes-sequence"
     if not root.is_dir():
@@ -86,11 +84,10 @@ def real_sequence() -> dict:
     agg = aggregate_scene(src, src.scenes()[0], cfg)
     kfs = [kb.keyframe for kb in agg.keyframes]
     ex = extras_config(cfg)
-    pts, scan = voxel_downsample(agg.static_points, ex.visibility.aggregate_cell, agg.static_scan)
-    rays = AggregatedRays(pts, agg.scan_origins[scan], agg.scene_from_global)
+    rays = static_rays(agg, ex.visibility.aggregate_cell)
     centres = cfg.grid.voxel_centers()
     far = np.hypot(centres[..., 0], centres[..., 1]) > 25.0
-    out = {"keyframes": len(kfs), "aggregated_rays": int(len(pts))}
+    out = {"keyframes": len(kfs), "aggregated_rays": int(len(rays.points))}
     for name, r in (("keyframe_only", None), ("aggregated", rays)):
         extras = SceneExtras(src, kfs, [None] * len(kfs), cfg.grid, ex, agg.heights, r)
         masks, timing = _timed(lambda extras=extras: [extras._mask_lidar(k) for k in kfs], 1)

@@ -33,11 +33,13 @@ from datatools.nuscenes_source import NuScenesSource
 from datatools.records import Annotations, Keyframe, LidarSweep, SceneRecord
 from datatools.supervision import OCC_UNKNOWN
 from labels.config import OccConfig
+from labels.densify import voxel_downsample
 from labels.heights import GroundCells, SceneHeights, ground_cells, recover_heights
 from labels.problems import Problem
+from labels.visibility import AggregatedRays
 
 __all__ = ["ObjectCloud", "KeyframeBoxes", "SceneAggregate", "aggregate_scene", "enlarged_boxes",
-           "box_pose", "keyframe_boxes"]
+           "box_pose", "keyframe_boxes", "static_rays"]
 
 _KNOWN_CATEGORIES = frozenset(NUSCENES_LIDARSEG_NAMES)
 
@@ -387,3 +389,10 @@ def _box_problems(kf_boxes: list[KeyframeBoxes], objects: dict, categories: dict
                 out.append(Problem("empty_box", f"box of instance {inst} ({cat}) holds no LiDAR point in any scan "
                                    "of the scene: it adds no occupancy", None, kb.keyframe.token, "noted"))
     return out
+
+
+def static_rays(aggregate: SceneAggregate, cell: float) -> AggregatedRays:
+    """The scene's static returns averaged on ``cell`` metre cells, each with the origin of the scan
+    of its cell's first point, for the aggregated ``mask_lidar``."""
+    points, scan = voxel_downsample(aggregate.static_points, cell, aggregate.static_scan)
+    return AggregatedRays(points, aggregate.scan_origins[scan], aggregate.scene_from_global)

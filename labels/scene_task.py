@@ -40,9 +40,8 @@ from datatools.geometry import invert_transform
 from datatools.grid import SURROUNDOCC_GRID
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
-from labels.aggregate import aggregate_scene
+from labels.aggregate import aggregate_scene, static_rays
 from labels.config import OccConfig
-from labels.densify import voxel_downsample
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
 from labels.extras import (
     EXTRA_FILES,
@@ -56,7 +55,6 @@ from labels.occupancy import label_keyframe
 from labels.problems import Problem
 from labels.semantics import static_labels
 from labels.surface import surfaces
-from labels.visibility import AggregatedRays
 
 __all__ = ["SceneTask", "SampleResult", "SceneTiming", "SceneResult", "run_scene_task", "build_key",
            "failed_result", "register_source", "SCENE_RECORD", "LABELS_FILE", "EXPORTS"]
@@ -347,9 +345,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
     scene_extras = None
     if task.extras:
         ex_config = extras_config(config)
-        static_pts, static_scan = voxel_downsample(agg.static_points, ex_config.visibility.aggregate_cell,
-                                                   agg.static_scan)
-        rays = AggregatedRays(static_pts, agg.scan_origins[static_scan], agg.scene_from_global)
+        rays = static_rays(agg, ex_config.visibility.aggregate_cell)
         scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
                                    ex_config, agg.heights, rays)
     if scene_extras is not None:

@@ -255,19 +255,16 @@ def test_aggregated_lidar_mask_observes_more_of_a_real_scene(realdata_dir):
     """On the real sequence the aggregated mask holds the keyframe-only one and sees far more of
     the content beyond 25 m, which one scan's rings leave mostly unobserved."""
     from datatools.nuscenes_source import NuScenesSource
-    from labels.aggregate import aggregate_scene
+    from labels.aggregate import aggregate_scene, static_rays
     from labels.config import OccConfig
-    from labels.densify import voxel_downsample
     from labels.extras import SceneExtras, extras_config
-    from labels.visibility import AggregatedRays
 
     src = NuScenesSource(realdata_dir / "nuscenes-sequence", "v1.0-mini")
     cfg = OccConfig()
     agg = aggregate_scene(src, src.scenes()[0], cfg)
     kfs = [kb.keyframe for kb in agg.keyframes]
     ex = extras_config(cfg)
-    pts, scan = voxel_downsample(agg.static_points, ex.visibility.aggregate_cell, agg.static_scan)
-    rays = AggregatedRays(pts, agg.scan_origins[scan], agg.scene_from_global)
+    rays = static_rays(agg, ex.visibility.aggregate_cell)
     single = SceneExtras(src, kfs, [None] * len(kfs), cfg.grid, ex, agg.heights)._mask_lidar(kfs[5])
     merged = SceneExtras(src, kfs, [None] * len(kfs), cfg.grid, ex, agg.heights, rays)._mask_lidar(kfs[5])
     assert np.all(merged >= single)
