@@ -118,7 +118,8 @@ def test_hill_labels_are_as_good_as_the_level_worlds(hill, tmp_path) -> None:
 @pytest.mark.slow
 def test_real_sequence_road_in_one_or_two_layers(realdata_dir) -> None:
     """On the real sequence the recovered heights keep the road thin (poses as given: half the road
-    columns span three or more layers)."""
+    columns span three or more layers), and the ego-frame grid holds what stands 3.25-4.75 m above
+    the road (tree crowns, walls: the former [-5, 3] grid cut it)."""
     src = NuScenesSource(realdata_dir / "nuscenes-sequence", "v1.0-mini")
     config = OccConfig(static_cell=1.0, static_downsample=0.4, object_cell=0.4)
     scene = src.scenes()[0]
@@ -126,6 +127,9 @@ def test_real_sequence_road_in_one_or_two_layers(realdata_dir) -> None:
     static = static_labels(agg, config)
     grids = [label_keyframe(s, static, config) for s in surfaces(agg, config, agg.keyframes[::5])]
     assert _thick_road_share(grids) < 0.05
+    top = config.grid.points_to_index(np.array([[0.0, 0.0, 3.25]]))[0, 2]
+    high = np.concatenate([g[:, :, top:].ravel() for g in grids])
+    assert np.isin(high, [15, 16]).sum() > 100  # manmade and vegetation above 3.25 m
 
 
 def _pitched(x: float, pitch: float) -> np.ndarray:
