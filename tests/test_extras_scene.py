@@ -135,7 +135,8 @@ def test_synthetic_flags_schema_and_masks(synth):
         ring = occ & (r > 6.0) & (r < 20.0)
         # cameras and LiDAR see most occupied surface a few metres out, and nothing below the ground
         assert cam[ring].mean() > 0.6 and lid[ring].mean() > 0.5
-        assert not cam[:, :, :9].any() and not lid[:, :, :9].any()
+        ground = DEFAULT_GRID.points_to_index(np.zeros((1, 3)))[0, 2]  # the road's layer
+        assert not cam[:, :, :ground].any() and not lid[:, :, :ground].any()
         assert cam.sum() > 50_000 and lid.sum() > 20_000
 
 

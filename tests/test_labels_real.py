@@ -14,10 +14,12 @@ from typer.testing import CliRunner
 
 from datatools.boxes import points_in_boxes
 from datatools.geometry import transform_points
+from datatools.grid import SURROUNDOCC_GRID
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
 from labels.build import build_occ
 from labels.config import OccConfig
+from labels.heights import HeightConfig
 
 SURROUNDOCC_RANGE = (31_000, 40_000)  # SurroundOcc's own generator on this sequence, per keyframe
 
@@ -35,8 +37,7 @@ def sequence_default(realdata_dir, tmp_path_factory):
 
 
 def _export_in_ego(src: NuScenesSource, rows: np.ndarray, kf) -> np.ndarray:
-    grid = OccConfig().grid
-    centres = grid.index_to_center(rows[:, :3])
+    centres = SURROUNDOCC_GRID.index_to_center(rows[:, :3])  # the export's grid is in the LiDAR frame
     return transform_points(kf.ego_from_lidar, centres)
 
 
@@ -91,9 +92,13 @@ def test_real_sequence_faithful_mode_matches_surroundoccs_counts(realdata_dir, s
     rows = np.load(out / sample.exports["surroundocc"])
     # the per-keyframe loop is SurroundOcc's: its voxel count falls in the range its generator gives
     assert 0.9 * SURROUNDOCC_RANGE[0] <= len(rows) <= 1.1 * SURROUNDOCC_RANGE[1], len(rows)
-    default = np.load(sequence_default[1] / sequence_default[0].scenes[0].samples[0].path)["semantics"]
+    # with the same poses (faithful keeps them as given; the default mode's heights would move the
+    # other scans' road off the faithful mode's many layers) the default mode finds the surfaces
+    # the faithful one finds, give or take one voxel
+    as_given = build_occ(OccConfig(heights=HeightConfig(recover=False)), _sequence(realdata_dir), "v1.0-mini",
+                         tmp_path / "as_given", workers=1, keyframe_limit=1, extras=False, progress=False)
+    default = np.load(tmp_path / "as_given" / as_given.scenes[0].samples[0].path)["semantics"]
     faithful = np.load(out / sample.path)["semantics"]
-    # the default mode finds the surfaces the faithful one finds, give or take one voxel
     near_default = binary_dilation(default != 17, np.ones((3, 3, 3), bool))
     covered = near_default[faithful != 17].mean()
     assert covered > 0.95, covered
