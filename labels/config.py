@@ -1,7 +1,7 @@
 """The one frozen configuration of the occupancy label generator (``gaussianad-data build-occ``).
 
 Defaults are SurroundOcc's generator settings where it has one (Poisson depth 10, density quantile
-0.1, kNN 20 for normals, a ±3 m ego cube, 0.5 m voxels over ``[-50, -50, -5, 50, 50, 3]``, boxes
+0.1, kNN 20 for normals, a ±3 m ego cube, 0.5 m voxels holding SurroundOcc's volume, boxes
 enlarged by 10 % and lowered by 0.1 m for the cut-out). The remaining fields are this project's
 additions (the fast default mode's downsampling and cell sizes, the semantic distance cap, the crop
 margin); each docstring says why. The whole dataclass is recorded in the label store's manifest and
@@ -15,13 +15,16 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 
 from datatools.grid import DEFAULT_GRID, GridSpec
+from labels.heights import HeightConfig
 
 __all__ = ["OccConfig", "MODES"]
 
 MODES: tuple[str, ...] = ("default", "faithful")
-"""``default``: the static map is meshed once per scene and every object once in its own box frame,
-then placed per keyframe. ``faithful``: SurroundOcc's loop, one Poisson reconstruction of the whole
-merged cloud per keyframe. Both share aggregation, voxelization and semantics."""
+"""``default``: every scan's ego height is recovered (:mod:`labels.heights`) and the corrected poses
+are used throughout; the static map is meshed once per scene and every object once in its own box
+frame, then placed per keyframe. ``faithful``: the poses as given (z = 0 in nuScenes) and
+SurroundOcc's loop, one Poisson reconstruction of the whole merged cloud per keyframe. Both share
+aggregation, voxelization and semantics."""
 
 
 @dataclass(frozen=True)
@@ -68,9 +71,15 @@ class OccConfig:
             meshed; its points themselves mark its voxels.
         include_points: default mode: the voxels of the aggregated points themselves are occupied
             too (points lie on surfaces; the mesh only adds between them).
-        semantic_max_distance: an occupied voxel takes the class of its nearest labelled point only
-            when that point is within this distance of the voxel centre; otherwise it is 0 (ignore),
-            not guessed. SurroundOcc has no cap.
+        heights: default mode: the ego height recovery (ground registration between scans).
+        semantic_max_distance: an occupied voxel takes the class of its nearest labelled point when
+            that point is within this distance of the voxel centre, plus ``semantic_reach_per_metre``
+            per metre of horizontal range (SurroundOcc has no cap; a fixed 1 m cap left 15 % of the
+            occupied voxels without a class, in stripes between far LiDAR rings).
+        semantic_reach_per_metre: growth of that reach with range (the gaps between rings grow).
+        semantic_propagate: the occupied voxels beyond every reach take the majority class of their
+            labelled neighbours, step by step along the surface (:func:`labels.semantics.propagate_labels`);
+            off, they are 0 (ignore).
     """
 
     mode: str = "default"
@@ -93,12 +102,17 @@ class OccConfig:
     min_object_points_to_mesh: int = 50
     include_points: bool = True
     semantic_max_distance: float = 1.0
+    semantic_reach_per_metre: float = 0.05
+    semantic_propagate: bool = True
+    heights: HeightConfig = field(default_factory=HeightConfig)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"OccConfig.mode must be one of {MODES}, got {self.mode!r}")
         if isinstance(self.grid, dict):
             object.__setattr__(self, "grid", GridSpec.from_dict(self.grid))
+        if isinstance(self.heights, dict):
+            object.__setattr__(self, "heights", HeightConfig(**self.heights))
         object.__setattr__(self, "ego_half_extent", tuple(float(v) for v in self.ego_half_extent))
         if len(self.ego_half_extent) != 3:
             raise ValueError(f"OccConfig.ego_half_extent needs 3 values, got {self.ego_half_extent}")
@@ -115,7 +129,8 @@ class OccConfig:
         for name in ("static_cell", "object_cell", "semantic_max_distance"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"OccConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("crop_margin", "static_downsample", "object_downsample", "box_lower"):
+        for name in ("crop_margin", "static_downsample", "object_downsample", "box_lower",
+                     "semantic_reach_per_metre"):
             if getattr(self, name) < 0:
                 raise ValueError(f"OccConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -138,6 +153,8 @@ class OccConfig:
             kw["grid"] = GridSpec.from_dict(kw["grid"])
         if "ego_half_extent" in kw:
             kw["ego_half_extent"] = tuple(kw["ego_half_extent"])
+        if "heights" in kw:
+            kw["heights"] = HeightConfig(**kw["heights"])
         return cls(**kw)
 
     def fingerprint(self) -> str:

@@ -10,7 +10,8 @@ Degradation rules (what happens to a sample; the problem is always named):
 
 - unreadable scan (missing, truncated, NaN): left out of the aggregation (``skipped_sweep``); the
   scene's keyframes are built from the other scans, including a keyframe whose own scan it is;
-- missing lidarseg of a keyframe: its static points label voxels "occupied, unknown" (255);
+- missing lidarseg of a keyframe: its static points label its own voxels "occupied, unknown" (255);
+  the other keyframes are labelled as if that scan had no labelled points;
 - a sample whose surface holds no point at all is skipped (no files, flags False);
 - a scene whose records cannot be read, or any unexpected error, skips the scene.
 """
@@ -36,9 +37,10 @@ from datatools.atomic_io import (
 )
 from datatools.errors import DataError
 from datatools.geometry import invert_transform
+from datatools.grid import SURROUNDOCC_GRID
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
-from labels.aggregate import aggregate_scene
+from labels.aggregate import aggregate_scene, static_rays
 from labels.config import OccConfig
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
 from labels.extras import (
@@ -90,6 +92,8 @@ class SceneTask:
         keyframe_limit: build only the first N keyframes (aggregation still reads every scan).
         extras: also build the extra label groups (:mod:`labels.extras`); off, only ``semantics``
             is written and their flags are False with a reason.
+        source_key: the fingerprint of the code and of the dataroot's tables
+            (:func:`labels.resume.source_key`), part of the build key.
     """
 
     dataroot: str
@@ -100,18 +104,21 @@ class SceneTask:
     exports: tuple = ()
     keyframe_limit: Optional[int] = None
     extras: bool = True
+    source_key: str = ""
 
 
-def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int], extras: bool = True) -> str:
+def build_key(config: OccConfig, exports: tuple, keyframe_limit: Optional[int], extras: bool = True,
+              source: str = "") -> str:
     """What a finished scene must match to be reused: the occupancy configuration's fingerprint, the
-    extra groups' configuration (or their absence), the exports and the keyframe limit."""
+    extra groups' configuration (or their absence), the exports, the keyframe limit and ``source``
+    (the code and dataroot fingerprint of :func:`labels.resume.source_key`)."""
     if extras:
         blob = json.dumps(extras_config(config).to_dict(), sort_keys=True, separators=(",", ":"))
         groups = hashlib.sha256(blob.encode()).hexdigest()[:16]
     else:
         groups = "no-extras"
     limit = keyframe_limit if keyframe_limit else "all"
-    return f"{config.fingerprint()}|{groups}|{','.join(sorted(exports))}|{limit}"
+    return f"{config.fingerprint()}|{groups}|{','.join(sorted(exports))}|{limit}|{source}"
 
 
 @dataclass(frozen=True)
@@ -127,6 +134,9 @@ class SampleResult:
         reasons: flag -> why it is False.
         occupied_voxels: voxels that are neither empty (17) nor outside the grid.
         exports: export name -> file relative to the store root.
+        pose_height: metres added to the recorded ego pose's z at this keyframe by the height
+            recovery (:mod:`labels.heights`; 0 in faithful mode); every label of the sample is in
+            the frame of the corrected pose.
     """
 
     token: str
@@ -137,17 +147,18 @@ class SampleResult:
     reasons: dict
     occupied_voxels: int
     exports: dict = field(default_factory=dict)
+    pose_height: float = 0.0
 
     def to_dict(self) -> dict:
         return {"token": self.token, "index": self.index, "timestamp": self.timestamp, "path": self.path,
                 "flags": {f: bool(self.flags[f]) for f in SUPERVISION_FLAGS},
                 "reasons": dict(sorted(self.reasons.items())), "occupied_voxels": self.occupied_voxels,
-                "exports": dict(sorted(self.exports.items()))}
+                "exports": dict(sorted(self.exports.items())), "pose_height": round(self.pose_height, 4)}
 
     @classmethod
     def from_dict(cls, d: dict) -> SampleResult:
         return cls(d["token"], d["index"], d["timestamp"], d["path"], dict(d["flags"]), dict(d["reasons"]),
-                   d["occupied_voxels"], dict(d.get("exports", {})))
+                   d["occupied_voxels"], dict(d.get("exports", {})), float(d.get("pose_height", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -262,7 +273,7 @@ def run_scene_task(task: SceneTask, on_keyframe: Optional[Callable[[], None]] = 
         The :class:`SceneResult`; never raises for bad input or internal errors of this scene.
     """
     t_start = time.perf_counter()
-    key = build_key(task.config, task.exports, task.keyframe_limit, task.extras)
+    key = build_key(task.config, task.exports, task.keyframe_limit, task.extras, task.source_key)
     scene_dir = Path(task.out) / task.scene
     remove_stale_temporaries(scene_dir)
     try:
@@ -281,7 +292,8 @@ def failed_result(task: SceneTask, problem: Problem, seconds: float = 0.0) -> Sc
     """The result of a scene that could not be built (nothing recorded: a re-run retries it)."""
     return SceneResult(task.scene, "", "failed", (), (problem,), SceneTiming(total=seconds),
                        peak_rss_mib=_peak_rss_mib(), build_key=build_key(task.config, task.exports,
-                                                                         task.keyframe_limit, task.extras))
+                                                                         task.keyframe_limit, task.extras,
+                                                                         task.source_key))
 
 
 def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
@@ -314,7 +326,8 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         exported = {}
         if EXPORT_NAME in task.exports:
             lidar_from_ego = invert_transform(kf.ego_from_lidar)
-            exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, config, lidar_from_ego))
+            exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, config, lidar_from_ego,
+                                                                     SURROUNDOCC_GRID))
         t2 = time.perf_counter()
         t_label += t2 - t1
 
@@ -329,8 +342,12 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
     t2 = time.perf_counter()
     grids = {kf.token: semantics for kf, semantics, _ in built}
     scene_kfs = [kb.keyframe for kb in agg.keyframes]
-    scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
-                               extras_config(config)) if task.extras else None
+    scene_extras = None
+    if task.extras:
+        ex_config = extras_config(config)
+        rays = static_rays(agg, ex_config.visibility.aggregate_cell)
+        scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
+                                   ex_config, agg.heights, rays)
     if scene_extras is not None:
         problems.extend(scene_extras.problems)
     t_extras += time.perf_counter() - t2
@@ -363,7 +380,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         t_write += time.perf_counter() - t3
         occupied = int((semantics != 17).sum())
         samples.append(SampleResult(kf.token, kf.index, kf.timestamp, f"{task.scene}/{kf.token}/{LABELS_FILE}",
-                                    flags, reasons, occupied, export_paths))
+                                    flags, reasons, occupied, export_paths, agg.heights.at(kf.lidar.timestamp)))
     samples.sort(key=lambda s: s.index)
     timing = SceneTiming(t_aggregate, t_surface, t_label, t_extras, t_write, time.perf_counter() - t_start)
     result = SceneResult(task.scene, scene.token, "done", tuple(samples), tuple(problems), timing,

@@ -34,7 +34,7 @@ def test_config_defaults_are_surroundocc_and_round_trip():
     c = OccConfig()
     assert (c.poisson_depth, c.density_quantile, c.normals_knn, c.ego_half_extent) == (10, 0.1, 20, (3.0, 3.0, 3.0))
     assert c.grid == DEFAULT_GRID and c.grid.shape == (200, 200, 16) and c.grid.voxel_size == (0.5, 0.5, 0.5)
-    assert c.grid.point_cloud_range == [-50, -50, -5, 50, 50, 3]
+    assert c.grid.point_cloud_range == [-50, -50, -3.25, 50, 50, 4.75]
     assert (c.box_scale, c.box_lower, c.mode) == (1.1, 0.1, "default")
     d = c.to_dict()
     assert OccConfig.from_dict(d) == c
@@ -183,3 +183,40 @@ def test_enlarged_boxes_grow_ten_percent_and_drop_the_bottom():
     bottom = center[0, 2] - size[0, 2] / 2
     top = center[0, 2] + size[0, 2] / 2
     assert bottom == pytest.approx(0.0 - 0.1) and top == pytest.approx(-0.1 + 2.2)
+
+
+def test_default_grid_holds_surroundoccs_volume_in_the_ego_frame() -> None:
+    """SurroundOcc's z range [-5, 3] is in the LiDAR frame, 1.84 m above the ego origin: the native
+    ego-frame grid holds that volume, the top of a 4.5 m object, and the road inside one layer."""
+    from datatools.grid import DEFAULT_GRID, SURROUNDOCC_GRID
+
+    lidar_z = 1.84
+    assert DEFAULT_GRID.shape == SURROUNDOCC_GRID.shape == (200, 200, 16)
+    assert DEFAULT_GRID.range_min[2] <= SURROUNDOCC_GRID.range_min[2] + lidar_z + 0.1
+    assert DEFAULT_GRID.range_max[2] >= SURROUNDOCC_GRID.range_max[2] + lidar_z - 0.1
+    assert DEFAULT_GRID.contains(np.array([[10.0, -20.0, 4.5]]))[0]
+    road = DEFAULT_GRID.points_to_index(np.array([[0.0, 0.0, -0.2], [0.0, 0.0, 0.0], [0.0, 0.0, 0.2]]))
+    assert len(set(road[:, 2])) == 1  # road returns +-0.2 m around z = 0 share one layer
+
+
+@pytest.mark.slow
+def test_lattice_vertices_belong_to_the_cloud_whose_box_holds_them() -> None:
+    """Clouds meshed side by side on one lattice: Poisson's closing balloons reach into the
+    neighbours' lattice cells, and those vertices must not be handed to the neighbours."""
+    from labels.densify import ownership_margin, poisson_vertices_many
+
+    rng = np.random.default_rng(0)
+
+    def cap(radius: float, n: int, z_min: float) -> tuple[np.ndarray, np.ndarray]:
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v = v[v[:, 2] > z_min]
+        return v * radius, v
+
+    big, small = cap(2.0, 6000, 0.6), cap(0.3, 800, -1.0)  # a shallow open cap balloons under it
+    clouds = [big, small, cap(1.0, 3000, 0.3), small, big]
+    margin = ownership_margin(0.2)
+    for (pts, _), v in zip(clouds, poisson_vertices_many(clouds, 0.2, 0.0)):
+        assert len(v)
+        lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+        assert np.all((v >= lo) & (v <= hi))
