@@ -125,8 +125,9 @@ def test_images_are_consistent_with_the_lidar(nusc: NuScenes, world) -> None:
         z = pc[front][inside, 2]
         dz = np.abs(r.depth[row[inside], col[inside]] - z)
         still = static[front][inside]
-        # Static surfaces: same depth wherever the camera sees what the LiDAR saw (parallax hides a few).
-        assert np.median(dz[still]) < 0.05 and (dz[still] < 0.1 * z[still] + 0.05).mean() > 0.8
+        # Static surfaces: same depth wherever the camera sees what the LiDAR saw (parallax hides a few;
+        # the pixel the point falls in spans a depth range that grows with distance at grazing angles).
+        assert np.median(dz[still] / z[still]) < 0.01 and (dz[still] < 0.1 * z[still] + 0.05).mean() > 0.8
         owners = {a.instance_token: i for i, a in enumerate(sc.agents)}
         obj = ~still
         if obj.sum() > 20:
