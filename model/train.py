@@ -119,7 +119,8 @@ class TrainRun:
         Raises:
             ValueError: temporal history that can never arrive (``history_frames > 0`` with the
                 shuffled random stream, where every sample starts a scene), or a frozen randomly
-                initialised backbone (:func:`model.weights.random_frozen_backbone`).
+                initialised backbone (:func:`model.weights.random_frozen_backbone`), or shards whose
+                label grid (from their manifest) is not the model's ``label_grid``.
         """
         problems = []
         frames = self.model.model.temporal.history_frames
@@ -131,6 +132,13 @@ class TrainRun:
         frozen = random_frozen_backbone(self.model.model.backbone)
         if frozen is not None:
             problems.append(frozen)
+        label_grid = self.model.model.label_grid
+        if self.data.grid is not None and self.data.grid != label_grid:
+            # The same shape is not the same grid: labels of another range would train silently.
+            problems.append(f"the shards' label grid ({self.data.grid.range_min} .. {self.data.grid.range_max} m, "
+                            f"voxel {self.data.grid.voxel_size}) differs from the model's model.label_grid "
+                            f"({label_grid.range_min} .. {label_grid.range_max} m, voxel {label_grid.voxel_size}); "
+                            "set model.label_grid.* and model.grid.* to the shards' range, or rebuild the labels")
         if problems:
             raise ValueError("cannot train this configuration: " + "; ".join(problems))
 

@@ -253,3 +253,15 @@ def test_occupancy_class_weights_come_from_the_training_label_counts(shard_dir, 
     ck = load_checkpoint(summary.checkpoint)
     assert ck.config["model"]["loss"]["occ_class_weights"] == recorded     # resume and evaluation use them
     assert recorded[16] < recorded[3]                                      # frequent empty weighs less than car
+
+
+def test_shards_on_another_label_grid_are_refused(tmp_path):
+    from datatools.grid import SURROUNDOCC_GRID
+
+    cfg = build_config("tiny")
+    same = DataSource(urls=("unused.tar",), schema_version=1, grid=cfg.model.label_grid, description="unused")
+    TrainRun(out=tmp_path, model=cfg, train=TrainConfig(), data=same)
+    other = DataSource(urls=("unused.tar",), schema_version=1, grid=SURROUNDOCC_GRID, description="unused")
+    assert SURROUNDOCC_GRID.shape == cfg.model.label_grid.shape      # same shape, another volume
+    with pytest.raises(ValueError, match="shards' label grid"):
+        TrainRun(out=tmp_path, model=cfg, train=TrainConfig(), data=other)
