@@ -325,7 +325,11 @@ def tiny_config() -> GaussianADConfig:
     # Occupancy losses over every voxel, as the headline metric counts them: trained only inside
     # mask_camera, the refinement drifts unsupervised outside it, where the prior start is all there is
     # to know (IoU over all voxels fell from 39.0 % to 31.5 % in 50 steps while inside the mask it rose).
-    loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False)
+    # Unweighted cross-entropy: the class weights counted from the training labels (the default, on in
+    # `paper`) drew rare classes over the empty space of a short CPU run and held IoU at half the
+    # input-free prior (bench/learning.py, world seed 3, 200 steps: IoU 19.9 % weighted, 41.2 %
+    # unweighted, prior 40.2 %).
+    loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False, occ_class_weights_from_labels=False)
     return _validated(GaussianADConfig(name="tiny", model=model, loss=loss))
 
 
@@ -352,9 +356,40 @@ def build_config(name: str, overrides: Mapping[str, OverrideValue] | None = None
     if name not in _PRESETS:
         raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(_PRESETS)}")
     cfg = _PRESETS[name]()
+    # A grid's fields are set together: one at a time, a new range with the old voxel (or the other
+    # corner) may not be a whole number of voxels although the finished grid is.
+    grids: dict[str, dict[str, OverrideValue]] = {}
     for key, value in (overrides or {}).items():
-        cfg = _set_path(cfg, key.split("."), value, key)
+        prefix, _, leaf = key.rpartition(".")
+        if prefix and isinstance(_lookup(cfg, prefix.split(".")), GridSpec):
+            grids.setdefault(prefix, {})[leaf] = value
+        else:
+            cfg = _set_path(cfg, key.split("."), value, key)
+    for prefix, fields in grids.items():
+        cfg = _set_path(cfg, prefix.split("."), fields, prefix)
     return _validated(cfg)
+
+
+def _lookup(obj: Any, parts: list[str]) -> Any:
+    for part in parts:
+        if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
+            return None
+        obj = getattr(obj, part)
+    return obj
+
+
+def _grid_with(grid: GridSpec, fields: Mapping[str, OverrideValue], key: str) -> GridSpec:
+    hints = typing.get_type_hints(GridSpec)
+    unknown = set(fields) - set(hints)
+    if unknown:
+        raise ValueError(f"unknown config key {key}.{sorted(unknown)[0]}: GridSpec has no such field "
+                         f"(known: {', '.join(hints)})")
+    values = {name: _parse_value(fields[name], hints[name], f"{key}.{name}") if name in fields
+              else getattr(grid, name) for name in hints}
+    try:
+        return GridSpec(**values)
+    except ValueError as exc:
+        raise ValueError(f"config key {key!r}: {exc}") from exc
 
 
 def _set_path(obj: Any, parts: list[str], value: OverrideValue, full_key: str) -> Any:
@@ -370,6 +405,8 @@ def _set_path(obj: Any, parts: list[str], value: OverrideValue, full_key: str) -
         if not dataclasses.is_dataclass(current):
             raise ValueError(f"config key {full_key!r}: {head!r} is a {hint} value, it has no sub-keys")
         new = _set_path(current, parts[1:], value, full_key)
+    elif isinstance(current, GridSpec) and isinstance(value, Mapping):
+        new = _grid_with(current, value, full_key)
     else:
         if dataclasses.is_dataclass(current):
             sub = ", ".join(f.name for f in dataclasses.fields(current))

@@ -67,13 +67,15 @@ def _pose(x: float, y: float, yaw: float) -> np.ndarray:
 
 
 def _label_points(p: np.ndarray, centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray,
-                  classes: np.ndarray) -> np.ndarray:
-    """Occupancy ids of points ``p`` ``(P, 3)`` (world = current ego frame) for objects at given poses."""
+                  classes: np.ndarray, voxel_z: float) -> np.ndarray:
+    """Occupancy ids of voxel centres ``p`` ``(P, 3)`` (world = current ego frame, voxels ``voxel_z``
+    m tall) for objects at given poses: the ground is the layer whose voxels hold z = 0."""
     lab = np.full(len(p), 17, np.int64)
     ay = np.abs(p[:, 1])
-    ground = (p[:, 2] >= -0.5) & (p[:, 2] < 0.0)
+    half = voxel_z / 2
+    ground = (p[:, 2] >= -half) & (p[:, 2] < half)
     lab[ground] = np.where(ay[ground] < 7.0, 11, np.where(ay[ground] < 10.0, 13, 14))
-    lab[p[:, 2] < -0.5] = 0
+    lab[p[:, 2] < -half] = 0
     for c, s in _BUILDINGS:
         inside = np.all(np.abs(p[:, :2] - c[:2]) <= s[:2] / 2, axis=1) & (p[:, 2] >= 0) & (p[:, 2] < s[2])
         lab[inside] = 15
@@ -100,6 +102,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
     npts = m.heads.map_points
     h, w = m.image_size
     centres = grid.voxel_centers().reshape(-1, 3)
+    voxel_z = float(grid.voxel_size[2])
     cam_mask = (np.abs(centres[:, 0]) < 40.0) & (np.abs(centres[:, 1]) < 40.0)
     ks, ego_from_cam, img_from_ego = synthetic_cameras(m.num_cameras, (h, w))
     car, ped = DETECTION_CLASSES.index("car"), DETECTION_CLASSES.index("pedestrian")
@@ -130,7 +133,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
             det_labels.append(car if is_car else ped)
         c_arr, s_arr, y_arr = np.array(centers), np.array(sizes), np.array(yaws)
         v_arr, cls_arr = np.array(vels), np.array(classes)
-        occ = _label_points(centres, c_arr, s_arr, y_arr, cls_arr)
+        occ = _label_points(centres, c_arr, s_arr, y_arr, cls_arr, voxel_z)
         flow = np.zeros((len(centres), 3))
         idx = points_in_boxes(centres, c_arr, s_arr, y_arr)
         flow[idx >= 0, :2] = v_arr[idx[idx >= 0]]
@@ -144,7 +147,7 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
             c_k = c_arr.copy()
             c_k[:, :2] += v_arr * 0.5 * k
             # Future labels in the current ego frame, as the label store writes them.
-            fut_occ.append(_label_points(centres, c_k, s_arr, y_arr, cls_arr))
+            fut_occ.append(_label_points(centres, c_k, s_arr, y_arr, cls_arr, voxel_z))
             fut_pose.append(pose)
             lidar = pose @ _EGO_FROM_LIDAR[:, 3]                        # waypoints track the LiDAR origin
             ego_future.append([lidar[0], lidar[1], yaw_e])

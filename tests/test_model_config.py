@@ -79,3 +79,16 @@ def test_dict_round_trip():
     data["model"]["bogus"] = 1
     with pytest.raises(ValueError, match="bogus"):
         config_from_dict(data)
+
+
+def test_a_grid_is_overridden_as_a_whole():
+    # One field at a time, range_min (-20,-20,-4) with the default range_max (.., 4.75) would not be
+    # a whole number of 0.5 m voxels: the grid's fields are set together, then validated.
+    cfg = build_config("tiny", {"model.label_grid.range_min": "-20,-20,-4", "model.label_grid.range_max": "20,20,4",
+                                "model.label_grid.voxel_size": "1,1,1", "model.grid.range_min": "-20,-20,-4",
+                                "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "2,2,2"})
+    assert cfg.model.label_grid.shape == (40, 40, 8) and cfg.model.grid.shape == (20, 20, 4)
+    with pytest.raises(ValueError, match="model.label_grid"):
+        build_config("tiny", {"model.label_grid.range_min": "-20,-20,-4"})
+    with pytest.raises(ValueError, match="unknown config key"):
+        build_config("tiny", {"model.label_grid.origin": "0,0,0"})

@@ -76,7 +76,8 @@ def test_a_fresh_model_started_on_the_prior_draws_it():
 def test_a_fresh_planner_started_on_a_mean_plan_outputs_it():
     from model.testing import make_synthetic_batch
 
-    cfg = build_config("tiny", {"model.num_gaussians": "256"})
+    # the mean-plan start proper; with the velocity base (tiny's default) see test_model_plan_velocity.py
+    cfg = build_config("tiny", {"model.num_gaussians": "256", "model.heads.plan_velocity_base": "false"})
     torch.manual_seed(0)
     model = build_model(cfg).eval()
     mean = np.stack([0.94 + 3.0 * np.arange(1, 7), 0.1 * np.arange(1, 7) ** 2], 1)
@@ -84,7 +85,7 @@ def test_a_fresh_planner_started_on_a_mean_plan_outputs_it():
     batch = make_synthetic_batch(cfg, batch_size=1, seed=0)
     with torch.no_grad():
         plan = model(batch).waypoints[0, :, :2].numpy()
-    assert np.abs(plan - mean).max() < 1e-4
+    assert np.abs(plan - mean).max() < 0.02      # the refinement from the flowed Gaussians starts near zero
     with pytest.raises(ValueError, match="mean plan"):
         model.init_plan_from_mean(mean[:5])
 
@@ -100,7 +101,7 @@ def test_a_fresh_training_run_starts_on_the_training_splits_priors(tmp_path):
     from shards.reader import open_shards
 
     shards = train_data.build_shards(tmp_path / "b", scenes=2, samples=4, flags_of=lambda i: train_data.ALL)
-    cfg = build_config("tiny", train_data.MICRO_OVERRIDES)
+    cfg = build_config("tiny", {**train_data.MICRO_OVERRIDES, "model.heads.plan_velocity_base": "false"})
     assert cfg.model.init_from_labels                  # tiny's default
     run = TrainRun(tmp_path / "run", cfg, TrainConfig(steps=1), resolve_data_source(None, str(shards)))
     torch.manual_seed(0)
