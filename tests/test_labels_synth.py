@@ -27,8 +27,10 @@ from labels.resume import LOCK_NAME
 
 REPO = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-synth"
-QUALITY_FLOOR = {"precision": 0.92, "iou": 0.53, "miou": 0.38}
-"""Measured on this fixture's scene synth-0000 (default mode): precision 0.95, IoU 0.57, mIoU 0.41."""
+QUALITY_FLOOR = {"precision": 0.92, "iou": 0.42, "miou": 0.36}
+"""Measured on this fixture's scene synth-0000 (default mode): precision 0.94, IoU 0.44, mIoU 0.38. (It
+was IoU 0.57 when every synthetic scene drove 5 m/s in one lane: the ego now drives its own speed
+profile, lane and manoeuvres per scene, and a faster pass leaves fewer sweeps on each surface.)"""
 FAST_FIELDS = {"static_cell": 1.0, "static_downsample": 0.4, "object_cell": 0.4}
 FAST = OccConfig(**FAST_FIELDS)
 """Coarser meshing for the tests of the machinery (same code paths, a third of the time)."""

@@ -44,7 +44,9 @@ def _run(shard_dir: Path, out: Path, resume=None, model_over: dict | None = None
             "num_workers": 1, "shuffle_buffer": 8, "augment": False, "seed": 1, "deterministic": True,
             "image_every": 2}
     over.update(train_over)
-    model = build_config("tiny", {**train_data.MICRO_OVERRIDES, **(model_over or {})})
+    # class weights from the training labels: the trainer's default (tiny itself trains unweighted)
+    model = build_config("tiny", {**train_data.MICRO_OVERRIDES, "loss.occ_class_weights_from_labels": "true",
+                                  **(model_over or {})})
     return TrainRun(out=out, model=model, train=build_train_config(over),
                     data=resolve_data_source(manifest=str(shard_dir / "manifest.json")), resume=resume, progress=False)
 
