@@ -199,6 +199,8 @@ class ModelConfig:
             instead of the paper's uniform start, and the planner on the split's mean trajectory
             (:meth:`~model.gaussianad.GaussianAD.init_plan_from_mean`); off in ``paper``, on in ``tiny``.
         prior_opacity / prior_logit: opacity and class logit of the Gaussians placed on the prior.
+        prior_share: at most this share of ``num_gaussians`` is placed on the prior; the others keep
+            the uniform start, free to draw what the prior cannot know (a building, a parked car).
     """
 
     image_size: tuple[int, int] = (896, 1600)
@@ -215,6 +217,7 @@ class ModelConfig:
     init_from_labels: bool = False
     prior_opacity: float = 0.9
     prior_logit: float = 5.0
+    prior_share: float = 1.0
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     fpn: FPNConfig = field(default_factory=FPNConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -303,14 +306,16 @@ def tiny_config() -> GaussianADConfig:
     3,072 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
     occupancy on a 1 m x 1 m x 0.5 m grid (100x100x16) pooled 2x2x1 from the 0.5 m label grid (the
     road is one 0.5 m layer: a 1 m layer would draw it twice as thick), one history frame,
-    future-scene loss at the 1 s / 2 s / 3 s steps. Beyond the paper: the initial Gaussians and the
-    planner start from the training labels' priors (``init_from_labels``) and the planner reads the
-    ego history (``use_ego_history``), which a single frame cannot show.
+    future-scene loss at the 1 s / 2 s / 3 s steps (cross-entropy only). Beyond the paper: half the
+    initial Gaussians and the planner start from the training labels' priors (``init_from_labels``,
+    ``prior_share``; the other half keep the uniform start, free to draw what the prior cannot know)
+    and the planner reads the ego history (``use_ego_history``), which a single frame cannot show.
+    Its trainer defaults are :func:`model.train_config.preset_train_config`'s.
     """
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 0.5))
     model = ModelConfig(
         image_size=(96, 160), grid=grid, num_gaussians=3072, embed_dim=64,
-        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1, init_from_labels=True,
+        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1, init_from_labels=True, prior_share=0.5,
         backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
                                 out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),
         fpn=FPNConfig(channels=64, num_levels=3),
@@ -329,7 +334,11 @@ def tiny_config() -> GaussianADConfig:
     # `paper`) drew rare classes over the empty space of a short CPU run and held IoU at half the
     # input-free prior (bench/learning.py, world seed 3, 200 steps: IoU 19.9 % weighted, 41.2 %
     # unweighted, prior 40.2 %).
-    loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False, occ_class_weights_from_labels=False)
+    # No Lovász term on the future steps: its sort over every voxel of three more grids made a CPU step
+    # 1.5x slower for the same held-out numbers (bench/learning.py, world seed 1, 300 steps: IoU 40.6 %
+    # without, 40.4 % with; forecast IoU 42.4 % and 42.2 %; plan L2 1.77 and 1.79 m).
+    loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False, occ_class_weights_from_labels=False,
+                      future_lovasz_weight=0.0)
     return _validated(GaussianADConfig(name="tiny", model=model, loss=loss))
 
 
@@ -498,6 +507,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append("model.num_gaussians must be positive")
     if not 0 < m.scale_min <= m.init_scale <= m.scale_max:
         problems.append("model needs 0 < scale_min <= init_scale <= scale_max")
+    if not 0 < m.prior_share <= 1:
+        problems.append(f"model.prior_share must lie in (0, 1], got {m.prior_share}")
     if not 0 < m.init_opacity < 1 or not 0 < m.prior_opacity < 1:
         problems.append("model.init_opacity and model.prior_opacity must lie in (0, 1)")
     if not 0 <= m.prune_ratio < 1:

@@ -99,7 +99,7 @@ class GaussianAD(nn.Module):
         The paper's initialisation is uniform and learnable; this keeps it learnable and gives it
         the input-free prior as its starting point, so training begins where the prior is and the
         encoder learns what the cameras add. The first ``K`` Gaussians (K <= num_gaussians, see
-        :func:`model.gaussians.anchors_from_prior`) take the prior's cells: mean, axis-aligned
+        :func:`model.gaussians.anchors_from_prior`, at most ``model.prior_share`` of them) take the prior's cells: mean, axis-aligned
         scale, opacity ``model.prior_opacity``, semantic logit ``model.prior_logit`` on their class;
         the others keep the uniform initialisation.
 
@@ -110,7 +110,8 @@ class GaussianAD(nn.Module):
             K, the Gaussians placed on the prior.
         """
         m = self.cfg.model
-        a = anchors_from_prior(labels, label_grid, m.num_gaussians, m.scale_min, m.scale_max)
+        budget = max(1, int(m.num_gaussians * m.prior_share))
+        a = anchors_from_prior(labels, label_grid, budget, m.scale_min, m.scale_max)
         k = len(a.classes)
         if k == 0:
             return 0

@@ -42,7 +42,7 @@ pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 def run():
     cfg = build_config("tiny", {"model.num_gaussians": "1024", "model.label_grid.voxel_size": "1,1,1",
                                 "model.grid.voxel_size": "2,2,2", "model.image_size": "64,96",
-                                "loss.flow_weight": "0.1"})
+                                "loss.flow_weight": "0.1", "loss.future_lovasz_weight": "0.5"})
     torch.manual_seed(0)
     model = build_model(cfg).train()
     batch = make_synthetic_batch(cfg, batch_size=2, seed=7)

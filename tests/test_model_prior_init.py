@@ -108,7 +108,9 @@ def test_a_fresh_training_run_starts_on_the_training_splits_priors(tmp_path):
     model = build_model(cfg)
     placed = _init_from_training_labels(model, run)
     priors = fit_training_priors(open_shards(shards))
-    expected = anchors_from_prior(priors.occupancy.labels, cfg.model.label_grid, cfg.model.num_gaussians,
+    budget = int(cfg.model.num_gaussians * cfg.model.prior_share)      # tiny: half on the prior, half uniform
+    assert budget < cfg.model.num_gaussians
+    expected = anchors_from_prior(priors.occupancy.labels, cfg.model.label_grid, budget,
                                   cfg.model.scale_min, cfg.model.scale_max)
     assert placed == len(expected.classes) > 0
     assert torch.sigmoid(model.anchor_opacities[:placed]).detach().numpy() == pytest.approx(cfg.model.prior_opacity)
@@ -116,3 +118,21 @@ def test_a_fresh_training_run_starts_on_the_training_splits_priors(tmp_path):
     first = model.planning.out[-1].bias.view(cfg.model.heads.future_steps, 4)[0, :2].detach().numpy()
     counts = priors.planning.counts
     assert first == pytest.approx((priors.planning.means[:, 0] * counts[:, None]).sum(0) / counts.sum(), abs=1e-5)
+
+
+def test_prior_share_keeps_the_rest_of_the_gaussians_uniform():
+    overrides = {"model.label_grid.range_min": "-20,-20,-4", "model.label_grid.range_max": "20,20,4",
+                 "model.label_grid.voxel_size": "1,1,1", "model.grid.range_min": "-20,-20,-4",
+                 "model.grid.range_max": "20,20,4", "model.grid.voxel_size": "1,1,1", "model.num_gaussians": "1200",
+                 "model.prior_share": "0.25"}
+    cfg = build_config("tiny", overrides)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    before = model.anchor_means.detach().clone()
+    with torch.no_grad():
+        placed = model.init_anchors_from_prior(_prior(), cfg.model.label_grid)
+    assert 0 < placed <= 300
+    assert torch.equal(model.anchor_means[placed:], before[placed:])           # the uniform start, untouched
+    assert torch.sigmoid(model.anchor_opacities[placed:]).detach().numpy() == pytest.approx(cfg.model.init_opacity)
+    with pytest.raises(ValueError, match="prior_share"):
+        build_config("tiny", {"model.prior_share": "0"})
