@@ -55,14 +55,14 @@ def train_command(
     from model.distributed import shutdown
     from model.loader import resolve_data_source
     from model.train import TrainingDiverged, TrainRun, resolve_resume, train
-    from model.train_config import build_train_config
+    from model.train_config import build_train_config, preset_train_config
 
     model_over, train_over = split_overrides(list(overrides or []))
     if steps is not None:
         train_over["train.steps"] = str(steps)
     try:
         model_cfg = build_config(config, model_over)
-        train_cfg = build_train_config(train_over)
+        train_cfg = build_train_config(train_over, base=preset_train_config(config))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     try:

@@ -13,7 +13,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Union
 
-__all__ = ["TrainConfig", "build_train_config", "train_config_from_dict", "AMP_MODES", "RESUME_DATA_MODES"]
+__all__ = ["TrainConfig", "build_train_config", "preset_train_config", "train_config_from_dict", "AMP_MODES",
+           "RESUME_DATA_MODES"]
 
 AMP_MODES: tuple[str, ...] = ("off", "bf16", "fp16")
 RESUME_DATA_MODES: tuple[str, ...] = ("exact", "reseed")
@@ -190,6 +191,26 @@ def build_train_config(overrides: Union[Mapping[str, Any], None] = None,
             raise ValueError(f"unknown train config key {raw_key!r} (known: {_known()})")
         changes[key] = _parse(value, hints[key], key)
     return dataclasses.replace(cfg, **changes)
+
+
+def preset_train_config(preset: str) -> TrainConfig:
+    """The trainer's defaults for a model preset (``gaussianad-train --config``); overrides go on top.
+
+    ``paper`` keeps the paper's optimisation (AdamW 2e-4, the backbone at 0.1x: it starts from
+    pretrained weights). ``tiny`` trains from scratch on a CPU budget of a few hundred steps, where
+    2e-4 moves the zero-initialised refinement layers too little to leave the label prior it starts
+    on: it takes 1e-3 and trains its randomly initialised backbone at the full rate
+    (``bench/learning.py``, world seed 1, 300 steps: occupancy IoU 39.3 % at 2e-4 / 0.1x, 40.4 % at
+    1e-3 / 1x, prior 36.9 %; plan L2 1.82 and 1.79 m).
+
+    Raises:
+        ValueError: unknown preset.
+    """
+    if preset == "paper":
+        return TrainConfig()
+    if preset == "tiny":
+        return TrainConfig(lr=1e-3, backbone_lr_mult=1.0)
+    raise ValueError(f"unknown preset {preset!r} (known: paper, tiny)")
 
 
 def train_config_from_dict(data: Mapping[str, Any]) -> TrainConfig:

@@ -14,6 +14,7 @@ from cli.eval import app as eval_app
 from cli.train import app as train_app
 from datatools.supervision import SUPERVISION_FLAGS
 from model.evaluate import upsample_labels
+from model.train_config import preset_train_config
 
 runner = CliRunner()
 EVAL_SAMPLES = 8
@@ -49,7 +50,9 @@ def test_train_writes_metrics_checkpoints_and_tensorboard(trained):
     last = (trained / "checkpoints" / "last.pt").read_bytes()
     assert last == (trained / "checkpoints" / "step-00000003.pt").read_bytes()
     assert any(p.name.startswith("events.out.tfevents") for p in (trained / "tensorboard").iterdir())
-    assert json.loads((trained / "config.json").read_text())["train"]["steps"] == 3
+    recorded = json.loads((trained / "config.json").read_text())["train"]
+    assert recorded["steps"] == 3
+    assert recorded["lr"] == preset_train_config("tiny").lr            # --config tiny brings its trainer defaults
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from model.schedule import CosineSchedule, bounded_warmup, lr_factor
-from model.train_config import TrainConfig, build_train_config, train_config_from_dict
+from model.train_config import TrainConfig, build_train_config, preset_train_config, train_config_from_dict
 
 
 def test_warmup_is_linear_and_cosine_ends_at_the_floor():
@@ -74,3 +74,13 @@ def test_the_unknown_key_message_lists_the_valid_keys():
         build_train_config({"learning_rate": 1})
     assert "lr" in str(err.value) and "batch_size" in str(err.value)
     assert TrainConfig().weight_decay == 0.01 and TrainConfig().backbone_lr_mult == 0.1
+
+
+def test_each_preset_has_its_trainer_defaults_and_overrides_go_on_top():
+    assert preset_train_config("paper") == TrainConfig()            # the paper's AdamW 2e-4, backbone 0.1x
+    tiny = preset_train_config("tiny")
+    assert tiny.lr > TrainConfig().lr and tiny.backbone_lr_mult == 1.0   # from scratch: the backbone at full rate
+    over = build_train_config({"train.lr": "3e-4"}, base=tiny)
+    assert over.lr == 3e-4 and over.backbone_lr_mult == tiny.backbone_lr_mult
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset_train_config("huge")
