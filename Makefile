@@ -17,7 +17,7 @@ SPCONV ?=
 TORCHVISION ?= auto
 WHEELS := SPCONV="$(SPCONV)" TORCHVISION="$(TORCHVISION)" $(PY) -m cli.wheels
 
-.PHONY: setup demo test test-fast bench gpu-check lint clean
+.PHONY: setup demo test test-fast bench bench-learning gpu-check lint clean
 
 setup: $(STAMP)
 
@@ -73,8 +73,16 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
+# The quick benchmarks (minutes); the learning curve (bench-learning, ~40 min on 2 cores) and the GPU
+# check (gpu-check) run on their own.
+SLOW_BENCH := bench/learning.py bench/gpu.py
 bench: $(STAMP)
-	@for b in bench/[!_]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@for b in bench/[!_]*.py; do case " $(SLOW_BENCH) " in *" $$b "*) continue;; esac; \
+	  echo "== $$b"; $(PY) $$b || exit 1; done
+
+LEARNING_ARGS ?= --seed 3 --steps 150,300,600
+bench-learning: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) bench/learning.py $(LEARNING_ARGS)
 
 # On a GPU machine: CUDA against CPU on the same inputs, the paper preset at batch 1 and 2, tiny training
 # from shards, DDP over NCCL; JSON lines to stdout and bench_out/gpu-check.jsonl. Without CUDA it says
