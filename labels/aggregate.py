@@ -1,4 +1,4 @@
-"""Multi-sweep aggregation of one scene (steps 1-2 of SurroundOcc's generator, DESIGN.md "Labels").
+"""Multi-sweep aggregation of one scene (steps 1-2 of SurroundOcc's generator, docs/labels.md "How labels are made").
 
 Every LiDAR scan of the scene, keyframes and 20 Hz sweeps alike, is read once:
 

@@ -22,7 +22,7 @@ class EgoBody:
     """The ego car's box in its own ego frame (origin at the rear axle, on the road plane).
 
     Attributes:
-        length, width, height: metres (DESIGN.md's ego box is 4.084 m x 1.85 m).
+        length, width, height: metres (the ego box of docs/design.md is 4.084 m x 1.85 m).
         center_x: x of the box centre, metres ahead of the ego origin.
     """
 

@@ -8,7 +8,7 @@ Three pictures and one composite, each an ``(H, W, 3)`` uint8 RGB array (TensorB
 - :func:`render_plan_comparison`: planned versus true ego trajectory, with per-waypoint L2;
 - :func:`render_prediction`: all of those that a :class:`PredictionPair` has, in one picture.
 
-The error map follows the metric convention (DESIGN.md): truth 0 (noise) is ignored, a predicted 0
+The error map follows the metric convention (docs/design.md): truth 0 (noise) is ignored, a predicted 0
 counts as empty, truth 255 (occupied, class unknown) counts for geometry only, and voxels outside
 the optional mask are ignored. Captions with the metric numbers come from the caller, which has
 them from :mod:`model.metrics`; nothing here recomputes a metric.

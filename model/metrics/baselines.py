@@ -15,7 +15,7 @@ anything from its cameras.
   sample. It reads the ego's past, which a camera-only planner does not get.
 
 All coordinates are the keyframe's ego frame (x forward, y left), metres; waypoints are where the
-LiDAR origin will be (DESIGN.md, Time).
+LiDAR origin will be (docs/design.md, time).
 """
 
 from __future__ import annotations

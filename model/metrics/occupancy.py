@@ -1,6 +1,6 @@
 """Semantic occupancy metrics: per-class IoU over classes 1-16, their mean (mIoU), and geometry IoU.
 
-Label convention (DESIGN.md): 0 noise/ignore, 1..16 classes, 17 empty, 255 occupied with an unknown
+Label convention (docs/design.md): 0 noise/ignore, 1..16 classes, 17 empty, 255 occupied with an unknown
 class. Over a dataset the counts are summed first and the ratios taken last (the SurroundOcc /
 Occ3D convention), so large scenes weigh more than small ones.
 
