@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from datatools.errors import DataError
+from cli.errors import EXIT_DATA, handle_errors
 
 
 def _scene_list(values: Optional[list[str]]) -> Optional[list[str]]:
@@ -79,13 +79,10 @@ def build_occ(
         config = dataclasses.replace(OccConfig(), **changes)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
-    try:
+    with handle_errors(RuntimeError):  # RuntimeError: the ray executor without Ray installed
         summary = run(config, dataroot, version, out, split=split, scenes=_scene_list(scenes), workers=workers,
                       executor=executor, ray_address=ray_address, strict=strict, exports=exports,
                       keyframe_limit=keyframe_limit, extras=extras, progress=progress)
-    except (DataError, RuntimeError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=1) from None
     typer.echo(str(summary))
     if not summary.ok:
-        raise typer.Exit(code=1)
+        raise typer.Exit(EXIT_DATA)

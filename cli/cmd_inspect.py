@@ -6,16 +6,13 @@ from pathlib import Path
 
 import typer
 
-from datatools.errors import DataError
+from cli.errors import handle_errors
 
 
 def inspect(folder: Path = typer.Argument(..., exists=True, help="Shard folder (or its manifest.json).")) -> None:
     """Print one row per shard and the samples per supervision flag, from the manifest."""
     from shards.inspect import inspect_shards
 
-    try:
+    with handle_errors():
         table = inspect_shards(folder)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     typer.echo(table.describe())

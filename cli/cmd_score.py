@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from datatools.errors import DataError
+from cli.errors import handle_errors
 
 
 def score(
@@ -21,11 +21,8 @@ def score(
     """Score labels against truth: precision, recall, IoU, mIoU and per-class IoU."""
     from labels.score_store import score_store
 
-    try:
+    with handle_errors():
         result = score_store(labels, truth, progress=progress)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     typer.echo(result.table())
     if json_out is not None:
         json_out.write_text(json.dumps({"samples": result.samples, **result.score.to_dict()}, indent=2) + "\n")

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from datatools.errors import DataError
+from cli.errors import handle_errors
 
 _UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
           "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
@@ -51,9 +51,6 @@ def shard(
         raise typer.BadParameter(exc.message, param_hint="--maxsize") from None
     config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(size, maxcount), workers,
                          strict, overwrite, progress=not quiet)
-    try:
+    with handle_errors():
         summary = write_shards(config)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     typer.echo(summary.describe())

@@ -14,6 +14,7 @@ from typing import Optional
 
 import typer
 
+from cli.errors import handle_errors
 from datatools.errors import DataError
 from datatools.viz.sample import VizSample
 from datatools.viz.show import ShowOptions, render_sample
@@ -58,16 +59,13 @@ def show(
     for name, path in (("--labels", labels), ("--shards", shards), ("--dataroot", dataroot)):
         if path is not None and not path.exists():
             raise typer.BadParameter(f"{name} {path} does not exist")
-    try:
+    with handle_errors():
         viz = resolve_sample(labels=labels, shards=shards, index=index, dataroot=dataroot, version=version,
                              sample=sample)
         result = render_sample(viz, out, ShowOptions(camera_width=camera_width, max_width=max_width,
                                                      palette_colors=palette_colors, azimuth_deg=azimuth,
                                                      elevation_deg=elevation, hide_3d=tuple(hide_3d),
                                                      extent_3d=extent_3d, only=wanted))
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     for pic in result.pictures:
         typer.echo(f"{pic.path}  ({pic.size[0]}x{pic.size[1]})  {pic.description}")
     for name, reason in result.skipped:

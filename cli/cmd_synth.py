@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from datatools.errors import DataError
+from cli.errors import handle_errors
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -78,9 +78,6 @@ def synth(
         config = dataclasses.replace(base, **changes)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
-    try:
+    with handle_errors():
         summary = generate(config, out, overwrite=force)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=1) from None
     typer.echo(str(summary))

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from datatools.errors import DataError
+from cli.errors import EXIT_DATA, handle_errors
 
 
 def verify(
@@ -19,11 +19,8 @@ def verify(
     """Check checksums, members, shapes and counts of every shard against the manifest and schema."""
     from shards.verify import verify_shards
 
-    try:
+    with handle_errors():
         report = verify_shards(folder, workers=workers, images=not no_images, progress=not quiet)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     typer.echo(report.describe(), err=not report.ok)
     if not report.ok:
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_DATA)

@@ -14,6 +14,8 @@ from typing import Optional
 
 import typer
 
+from cli.errors import handle_errors
+
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
 
 
@@ -36,17 +38,18 @@ def eval_command(
     baselines: bool = typer.Option(True, help="score the input-free baselines beside the model"),
 ) -> None:
     """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
-    from datatools.errors import DataError
     from model.evaluate import EvalConfig, evaluate, format_table, training_split_source, write_report
     from model.loader import resolve_data_source
 
+    if (shards is None) == (manifest is None):
+        raise typer.BadParameter("give exactly one of --shards and --manifest")
     if not checkpoint.is_file():
         raise typer.BadParameter(f"checkpoint {checkpoint} does not exist")
     if dataroot is not None and not dataroot.is_dir():
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder")
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter("device must be auto, cpu or cuda")
-    try:
+    with handle_errors():
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
         pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
         train_data = training_split_source(data, baseline_split) if baselines else None
@@ -56,9 +59,6 @@ def eval_command(
             typer.echo(f"evaluating the {split!r} split the baselines are fitted on: they see its labels", err=True)
         report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device, max_samples, progress, render,
                                      pictures if render else None, train_data))
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
     write_report(report, out)
     typer.echo(format_table(report))
     typer.echo(f"metrics written to {out}" + (f"; pictures in {pictures}" if render else ""))

@@ -16,6 +16,8 @@ from typing import List, Optional
 
 import typer
 
+from cli.errors import handle_errors
+
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
 
 
@@ -50,13 +52,14 @@ def train_command(
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
     """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/ and TensorBoard events."""
-    from datatools.errors import DataError
     from model.config import build_config
     from model.distributed import shutdown
     from model.loader import resolve_data_source
-    from model.train import TrainingDiverged, TrainRun, resolve_resume, train
+    from model.train import TrainRun, resolve_resume, train
     from model.train_config import build_train_config, preset_train_config
 
+    if (shards is None) == (manifest is None):
+        raise typer.BadParameter("give exactly one of --shards and --manifest")
     model_over, train_over = split_overrides(list(overrides or []))
     if steps is not None:
         train_over["train.steps"] = str(steps)
@@ -66,19 +69,14 @@ def train_command(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     try:
-        data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
-        ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
-        try:
-            run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc)) from None
-        summary = train(run)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    except TrainingDiverged as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(3) from None
+        with handle_errors():
+            data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+            ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
+            try:
+                run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
+            except ValueError as exc:
+                raise typer.BadParameter(str(exc)) from None
+            summary = train(run)
     finally:
         shutdown()
     if summary.world_size == 1 or __import__("os").environ.get("RANK", "0") == "0":

@@ -52,6 +52,6 @@ def test_shard_verify_inspect_commands(realdata_dir, tmp_path):
     result = runner.invoke(app, [*args[:-1], "--maxsize", "lots"])
     assert result.exit_code == 2 and "maxsize" in result.output.lower()
     result = runner.invoke(app, [*args[:4], "v1.0-nope", *args[5:]])
-    assert result.exit_code == 2 and "v1.0-nope" in result.output
+    assert result.exit_code == 1 and "v1.0-nope" in result.output
     result = runner.invoke(app, [*args[:-3], "--split", "nosuchsplit"])
-    assert result.exit_code == 2 and "unknown split" in result.output
+    assert result.exit_code == 1 and "unknown split" in result.output

@@ -77,10 +77,10 @@ def test_bad_overrides_and_inputs_fail_with_a_message(tmp_path, shard_dir):
                                     "train.scene_sequential=false"])
     assert res.exit_code == 2 and "history_frames=1 needs the previous keyframes" in res.output
     res = runner.invoke(train_app, ["--shards", str(tmp_path / "missing.tar"), "--out", str(tmp_path)])
-    assert res.exit_code == 2 and "does not exist" in res.output
+    assert res.exit_code == 1 and "does not exist" in res.output
     res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--out", str(tmp_path / "x"),
                                     "--resume"])
-    assert res.exit_code == 2 and "nothing to resume" in res.output
+    assert res.exit_code == 1 and "nothing to resume" in res.output
 
 
 @pytest.mark.slow

@@ -134,10 +134,10 @@ def test_bad_input_names_the_file(label_store, tmp_path):
     shutil.copytree(label_store, bad)
     (bad / _SCENE / _TOKEN / "labels.npz").write_bytes(b"not a zip")
     r = _run(["--labels", str(bad), "--sample", _TOKEN, "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2
+    assert r.exit_code == 1
     assert "labels.npz" in r.output and _TOKEN in r.output
     r = _run(["--labels", str(bad), "--sample", "0" * 32, "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2 and "sample not found" in r.output
+    assert r.exit_code == 1 and "sample not found" in r.output
     r = _run(["--out", str(tmp_path / "o")])
     assert r.exit_code != 0 and "name a sample" in r.output
 
@@ -166,7 +166,7 @@ def test_shards_by_index_and_by_token_match_the_label_store(label_store, keyfram
     r = _run(["--shards", str(tar), "--sample", _TOKEN, "--out", str(by_token)])
     assert r.exit_code == 0 and (by_token / "bev.png").is_file(), r.output
     r = _run(["--shards", str(shard_dir), "--index", "5", "--out", str(tmp_path / "c")])
-    assert r.exit_code == 2 and "out of range" in r.output
+    assert r.exit_code == 1 and "out of range" in r.output
 
 
 def test_show_is_registered_in_gaussianad_data():
@@ -184,10 +184,10 @@ def test_missing_or_corrupt_image_names_the_file(keyframe_root, tmp_path):
     front = next((root / "samples" / "CAM_FRONT").glob("*.jpg"))
     front.write_bytes(front.read_bytes()[:200])          # truncated JPEG: header only
     r = _run(["--dataroot", str(root), "--version", "v1.0-mini", "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2 and front.name in r.output and "cannot be decoded" in r.output
+    assert r.exit_code == 1 and front.name in r.output and "cannot be decoded" in r.output
     front.unlink()
     r = _run(["--dataroot", str(root), "--version", "v1.0-mini", "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2 and front.name in r.output and "missing" in r.output
+    assert r.exit_code == 1 and front.name in r.output and "missing" in r.output
 
 
 @pytest.mark.slow
