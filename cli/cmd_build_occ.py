@@ -4,12 +4,33 @@ nuScenes-format dataset, one parallel, resumable task per scene."""
 from __future__ import annotations
 
 import dataclasses
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from cli.errors import EXIT_DATA, handle_errors
+
+
+class Mode(str, Enum):
+    """``--mode``: the values of ``labels.config.MODES``."""
+
+    default = "default"
+    faithful = "faithful"
+
+
+class Executor(str, Enum):
+    """``--executor``: the values of ``labels.executors.EXECUTORS``."""
+
+    process = "process"
+    ray = "ray"
+
+
+class Export(str, Enum):
+    """``--export``: the values of ``labels.scene_task.EXPORTS``."""
+
+    surroundocc = "surroundocc"
 
 
 def _scene_list(values: Optional[list[str]]) -> Optional[list[str]]:
@@ -32,12 +53,12 @@ def build_occ(
                                         "of <version>/splits.json."),
     scenes: Optional[list[str]] = typer.Option(None, "--scenes", help="Scene names (repeat or comma-separate)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Parallel scene tasks (default: all cores)."),
-    executor: str = typer.Option("process", "--executor", help="process (local pool) or ray."),
+    executor: Executor = typer.Option(Executor.process, "--executor", help="process (local pool) or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (default: start a "
                                               "local one)."),
-    mode: str = typer.Option("default", "--mode", help="default (mesh once per scene) or faithful (SurroundOcc's "
-                             "Poisson per keyframe)."),
-    export: Optional[list[str]] = typer.Option(None, "--export", help="Extra output format: surroundocc."),
+    mode: Mode = typer.Option(Mode.default, "--mode", help="default (mesh once per scene) or faithful (SurroundOcc's "
+                              "Poisson per keyframe)."),
+    export: Optional[list[Export]] = typer.Option(None, "--export", help="Extra output format (repeatable)."),
     strict: bool = typer.Option(False, "--strict", help="Exit non-zero when any problem is met."),
     semantic_max_distance: Optional[float] = typer.Option(None, "--semantic-max-distance",
                                                           help="Cap (m) of the nearest-labelled-point rule "
@@ -50,29 +71,20 @@ def build_occ(
 ) -> None:
     """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
     from labels.build import build_occ as run
-    from labels.config import MODES, OccConfig
-    from labels.executors import EXECUTORS
-    from labels.scene_task import EXPORTS
+    from labels.config import OccConfig
 
     if not dataroot.is_dir():
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder", param_hint="--dataroot")
     if out.exists() and not out.is_dir():
         raise typer.BadParameter(f"{out} exists and is not a folder", param_hint="--out")
-    if mode not in MODES:
-        raise typer.BadParameter(f"expected one of {', '.join(MODES)}, got {mode!r}", param_hint="--mode")
-    if executor not in EXECUTORS:
-        raise typer.BadParameter(f"expected one of {', '.join(EXECUTORS)}, got {executor!r}", param_hint="--executor")
-    if ray_address and executor != "ray":
+    if ray_address and executor is not Executor.ray:
         raise typer.BadParameter("--ray-address needs --executor ray", param_hint="--ray-address")
-    exports = tuple(export or ())
-    bad = [e for e in exports if e not in EXPORTS]
-    if bad:
-        raise typer.BadParameter(f"unknown export {bad[0]!r}; known: {', '.join(EXPORTS)}", param_hint="--export")
+    exports = tuple(e.value for e in export or ())
     if workers is not None and workers < 1:
         raise typer.BadParameter("must be >= 1", param_hint="--workers")
     if keyframe_limit is not None and keyframe_limit < 1:
         raise typer.BadParameter("must be >= 1", param_hint="--keyframe-limit")
-    changes: dict = {"mode": mode}
+    changes: dict = {"mode": mode.value}
     if semantic_max_distance is not None:
         changes["semantic_max_distance"] = semantic_max_distance
     try:
@@ -81,7 +93,7 @@ def build_occ(
         raise typer.BadParameter(str(exc)) from None
     with handle_errors(RuntimeError):  # RuntimeError: the ray executor without Ray installed
         summary = run(config, dataroot, version, out, split=split, scenes=_scene_list(scenes), workers=workers,
-                      executor=executor, ray_address=ray_address, strict=strict, exports=exports,
+                      executor=executor.value, ray_address=ray_address, strict=strict, exports=exports,
                       keyframe_limit=keyframe_limit, extras=extras, progress=progress)
     typer.echo(str(summary))
     if not summary.ok:

@@ -9,6 +9,7 @@ occupancy prior, Copy & Paste oracle, per-command mean plan, constant velocity),
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -17,6 +18,14 @@ import typer
 from cli.errors import handle_errors
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+
+
+class Device(str, Enum):
+    """``--device``: where the model runs (``auto``: CUDA when there is one)."""
+
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
 
 
 @app.command()
@@ -28,7 +37,7 @@ def eval_command(
     out: Path = typer.Option(..., help="metrics JSON to write"),
     dataroot: Optional[Path] = typer.Option(None, help="nuScenes-format dataroot: detection through the devkit's GT"),
     version: Optional[str] = typer.Option(None, help="dataroot version (default: the manifest's source version)"),
-    device: str = typer.Option("auto", help="auto, cpu or cuda"),
+    device: Device = typer.Option(Device.auto, help="auto, cpu or cuda"),
     max_samples: Optional[int] = typer.Option(None, help="evaluate only the first N samples"),
     render: int = typer.Option(0, min=0, help="prediction-vs-truth pictures of the first N samples"),
     render_dir: Optional[Path] = typer.Option(None, help="folder for those pictures (default: eval_pictures "
@@ -47,8 +56,6 @@ def eval_command(
         raise typer.BadParameter(f"checkpoint {checkpoint} does not exist")
     if dataroot is not None and not dataroot.is_dir():
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder")
-    if device not in ("auto", "cpu", "cuda"):
-        raise typer.BadParameter("device must be auto, cpu or cuda")
     with handle_errors():
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
         pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
@@ -57,7 +64,7 @@ def eval_command(
             typer.echo(f"no {baseline_split!r} split in the shards' manifest: no baselines", err=True)
         elif train_data is not None and split == baseline_split:
             typer.echo(f"evaluating the {split!r} split the baselines are fitted on: they see its labels", err=True)
-        report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device, max_samples, progress, render,
+        report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device.value, max_samples, progress, render,
                                      pictures if render else None, train_data))
     write_report(report, out)
     typer.echo(format_table(report))

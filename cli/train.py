@@ -11,6 +11,7 @@ Overrides are ``group.key=value`` words after the options: ``train.*`` (model.tr
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
@@ -19,6 +20,13 @@ import typer
 from cli.errors import handle_errors
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+
+
+class Preset(str, Enum):
+    """``--config``: the presets of ``model.config.preset_names()``."""
+
+    tiny = "tiny"
+    paper = "paper"
 
 
 def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
@@ -44,7 +52,7 @@ def train_command(
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
     manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
     split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
-    config: str = typer.Option("tiny", help="model preset: tiny or paper"),
+    config: Preset = typer.Option(Preset.tiny, help="model preset: tiny or paper"),
     steps: Optional[int] = typer.Option(None, help="optimizer steps (same as train.steps=N)"),
     out: Path = typer.Option(..., help="run folder: metrics.jsonl, checkpoints/, tensorboard/"),
     resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
@@ -64,8 +72,8 @@ def train_command(
     if steps is not None:
         train_over["train.steps"] = str(steps)
     try:
-        model_cfg = build_config(config, model_over)
-        train_cfg = build_train_config(train_over, base=preset_train_config(config))
+        model_cfg = build_config(config.value, model_over)
+        train_cfg = build_train_config(train_over, base=preset_train_config(config.value))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     try:

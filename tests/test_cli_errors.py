@@ -80,3 +80,34 @@ def test_handle_errors_codes(capsys):
     with pytest.raises(KeyError):                      # a bug keeps its traceback
         with handle_errors():
             raise KeyError("x")
+
+
+@pytest.mark.parametrize("app, args, option, choices", [
+    (data_app, ["build-occ", "--dataroot", "{tmp}", "--version", "v", "--mode", "fast"], "--mode",
+     ("default", "faithful")),
+    (data_app, ["build-occ", "--dataroot", "{tmp}", "--version", "v", "--executor", "dask"], "--executor",
+     ("process", "ray")),
+    (data_app, ["build-occ", "--dataroot", "{tmp}", "--version", "v", "--export", "occ3d"], "--export",
+     ("surroundocc",)),
+    (train_app, ["--config", "huge"], "--config", ("tiny", "paper")),
+    (eval_app, ["--checkpoint", "{tmp}/c.pt", "--device", "tpu"], "--device", ("auto", "cpu", "cuda")),
+])
+def test_a_bad_choice_is_a_usage_error_listing_the_choices(tmp_path, app, args, option, choices):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    result = runner.invoke(app, [*args, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2, result.output
+    assert option in result.stderr and all(repr(c) in result.stderr for c in choices), result.stderr
+
+
+def test_choices_match_the_library():
+    from cli.cmd_build_occ import Executor, Export, Mode
+    from cli.eval import Device
+    from cli.train import Preset
+    from labels.config import MODES
+    from labels.executors import EXECUTORS
+    from labels.scene_task import EXPORTS
+    from model.config import preset_names
+
+    assert tuple(m.value for m in Mode) == MODES and tuple(e.value for e in Executor) == EXECUTORS
+    assert tuple(e.value for e in Export) == EXPORTS and tuple(p.value for p in Preset) == preset_names()
+    assert [d.value for d in Device] == ["auto", "cpu", "cuda"]
