@@ -11,12 +11,22 @@ Overrides are ``group.key=value`` words after the options: ``train.*`` (model.tr
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from cli.errors import handle_errors
+
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+
+
+class Preset(str, Enum):
+    """``--config``: the presets of ``model.config.preset_names()``."""
+
+    tiny = "tiny"
+    paper = "paper"
 
 
 def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
@@ -42,7 +52,7 @@ def train_command(
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
     manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
     split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
-    config: str = typer.Option("tiny", help="model preset: tiny or paper"),
+    config: Preset = typer.Option(Preset.tiny, help="model preset: tiny or paper"),
     steps: Optional[int] = typer.Option(None, help="optimizer steps (same as train.steps=N)"),
     out: Path = typer.Option(..., help="run folder: metrics.jsonl, checkpoints/, tensorboard/"),
     resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
@@ -50,35 +60,31 @@ def train_command(
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
     """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/ and TensorBoard events."""
-    from datatools.errors import DataError
     from model.config import build_config
     from model.distributed import shutdown
     from model.loader import resolve_data_source
-    from model.train import TrainingDiverged, TrainRun, resolve_resume, train
+    from model.train import TrainRun, resolve_resume, train
     from model.train_config import build_train_config, preset_train_config
 
+    if (shards is None) == (manifest is None):
+        raise typer.BadParameter("give exactly one of --shards and --manifest")
     model_over, train_over = split_overrides(list(overrides or []))
     if steps is not None:
         train_over["train.steps"] = str(steps)
     try:
-        model_cfg = build_config(config, model_over)
-        train_cfg = build_train_config(train_over, base=preset_train_config(config))
+        model_cfg = build_config(config.value, model_over)
+        train_cfg = build_train_config(train_over, base=preset_train_config(config.value))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     try:
-        data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
-        ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
-        try:
-            run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc)) from None
-        summary = train(run)
-    except DataError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
-    except TrainingDiverged as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(3) from None
+        with handle_errors():
+            data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+            ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
+            try:
+                run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
+            except ValueError as exc:
+                raise typer.BadParameter(str(exc)) from None
+            summary = train(run)
     finally:
         shutdown()
     if summary.world_size == 1 or __import__("os").environ.get("RANK", "0") == "0":
