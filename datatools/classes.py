@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "OCC_CLASSES", "OCC_NOISE", "OCC_EMPTY", "OCC_NUM_CLASSES", "OCC_DYNAMIC", "OCC_COLORS",
+    "OCC_CLASSES", "OCC_NOISE", "OCC_EMPTY", "OCC_NUM_CLASSES", "SEMANTIC_CLASSES", "OCC_DYNAMIC", "OCC_COLORS",
     "LIDARSEG_TO_OCC", "lidarseg_to_occ", "category_to_occ", "DETECTION_CLASSES",
     "category_to_detection", "MAP_CLASSES", "NUSCENES_LIDARSEG_NAMES",
 ]
@@ -22,6 +22,9 @@ OCC_CLASSES: tuple[str, ...] = (
 OCC_NOISE = 0
 OCC_EMPTY = 17
 OCC_NUM_CLASSES = 18
+SEMANTIC_CLASSES: tuple[int, ...] = tuple(range(1, OCC_EMPTY))
+"""The 16 semantic class ids, 1 barrier ... 16 vegetation: the classes per-class IoU and mIoU score
+(0 noise and 17 empty are not classes)."""
 OCC_DYNAMIC: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 9, 10)
 """Classes of things that move (bicycle, bus, car, construction vehicle, motorcycle, pedestrian,
 trailer, truck): the Gaussians the future-scene flow applies to."""

@@ -20,12 +20,10 @@ from typing import Optional
 
 import numpy as np
 
-from datatools.classes import OCC_CLASSES, OCC_EMPTY
+from datatools.classes import OCC_CLASSES, OCC_EMPTY, SEMANTIC_CLASSES
+from datatools.iou import class_iou, iou
 
-__all__ = ["QualityCounts", "QualityScore", "count_labels", "score_labels", "SEMANTIC_CLASSES"]
-
-SEMANTIC_CLASSES: tuple[int, ...] = tuple(range(1, 17))
-"""Class ids scored by the per-class IoU (0 noise and 17 empty are not classes)."""
+__all__ = ["QualityCounts", "QualityScore", "count_labels", "score_labels"]
 
 
 @dataclass(frozen=True)
@@ -51,7 +49,7 @@ class QualityCounts:
 
     @classmethod
     def zero(cls) -> QualityCounts:
-        z = np.zeros(17, np.int64)
+        z = np.zeros(OCC_EMPTY, np.int64)  # ids 0..16
         return cls(0, 0, 0, z, z.copy(), z.copy())
 
     def score(self) -> QualityScore:
@@ -59,16 +57,11 @@ class QualityCounts:
         def ratio(a: float, b: float) -> float:
             return float(a / b) if b > 0 else float("nan")
 
-        per_class = {}
-        present = []
-        for c in SEMANTIC_CLASSES:
-            union = self.class_tp[c] + self.class_fp[c] + self.class_fn[c]
-            per_class[OCC_CLASSES[c]] = ratio(self.class_tp[c], union)
-            if self.class_tp[c] + self.class_fn[c] > 0:
-                present.append(per_class[OCC_CLASSES[c]])
+        per_class = class_iou(self.class_tp, self.class_fp, self.class_fn)
+        present = [per_class[OCC_CLASSES[c]] for c in SEMANTIC_CLASSES if self.class_tp[c] + self.class_fn[c] > 0]
         miou = float(np.mean(present)) if present else float("nan")
         return QualityScore(ratio(self.tp, self.tp + self.fp), ratio(self.tp, self.tp + self.fn),
-                            ratio(self.tp, self.tp + self.fp + self.fn), miou, per_class)
+                            iou(self.tp, self.fp, self.fn), miou, per_class)
 
 
 @dataclass(frozen=True)
@@ -118,11 +111,11 @@ def count_labels(pred: np.ndarray, truth: np.ndarray, mask: Optional[np.ndarray]
     fn = int(np.count_nonzero(~po & to))
     p = pred.astype(np.int64).ravel()
     t = truth.astype(np.int64).ravel()
-    p[(p < 1) | (p > 16)] = 0
-    t[(t < 1) | (t > 16)] = 0
-    both = np.bincount(p[(p == t) & (p > 0)], minlength=17)[:17]
-    pc = np.bincount(p[p > 0], minlength=17)[:17]
-    tc = np.bincount(t[t > 0], minlength=17)[:17]
+    p[(p < 1) | (p >= OCC_EMPTY)] = 0  # only the semantic classes 1..16 are counted per class
+    t[(t < 1) | (t >= OCC_EMPTY)] = 0
+    both = np.bincount(p[(p == t) & (p > 0)], minlength=OCC_EMPTY)[:OCC_EMPTY]
+    pc = np.bincount(p[p > 0], minlength=OCC_EMPTY)[:OCC_EMPTY]
+    tc = np.bincount(t[t > 0], minlength=OCC_EMPTY)[:OCC_EMPTY]
     return QualityCounts(tp, fp, fn, both.astype(np.int64), (pc - both).astype(np.int64), (tc - both).astype(np.int64))
 
 

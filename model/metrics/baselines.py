@@ -26,14 +26,13 @@ from typing import Optional
 
 import numpy as np
 
-from datatools.classes import OCC_EMPTY
+from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
 
 __all__ = ["OccupancyPrior", "CommandMeanPlanner", "TrainingPriors", "fit_occupancy_prior", "fit_command_mean",
            "fit_training_priors", "constant_velocity_plan", "NUM_COMMANDS"]
 
 NUM_COMMANDS = 3
 """Driving commands: 0 right, 1 left, 2 straight."""
-_NUM_LABELS = OCC_EMPTY + 1  # ids 0..17
 
 
 @dataclass(frozen=True)
@@ -90,7 +89,7 @@ class _VoxelClassCounts:
             self.counts = np.zeros((OCC_EMPTY, *sem.shape), np.int32)
         elif self.counts.shape[1:] != sem.shape:
             raise ValueError(f"occupancy grids of different shapes: {self.counts.shape[1:]} and {sem.shape}")
-        for c in range(1, _NUM_LABELS):
+        for c in range(1, OCC_NUM_CLASSES):
             self.counts[c - 1] += sem == c
         self.num += 1
 

@@ -19,14 +19,11 @@ from typing import Optional
 
 import numpy as np
 
-from datatools.classes import OCC_CLASSES, OCC_EMPTY, OCC_NOISE
+from datatools.classes import OCC_EMPTY, OCC_NOISE, OCC_NUM_CLASSES
+from datatools.iou import class_iou, iou
 from datatools.supervision import OCC_UNKNOWN
 
-__all__ = ["SEMANTIC_CLASSES", "OccupancyResult", "OccupancyAccumulator", "occupancy_metrics"]
-
-SEMANTIC_CLASSES: tuple[int, ...] = tuple(range(1, 17))
-"""Classes averaged by mIoU: 1 barrier ... 16 vegetation (17 empty and 0 noise are not)."""
-_NUM_LABELS = OCC_EMPTY + 1  # 0..17
+__all__ = ["OccupancyResult", "OccupancyAccumulator", "occupancy_metrics"]
 
 
 @dataclass(frozen=True)
@@ -53,7 +50,7 @@ class OccupancyResult:
 class OccupancyAccumulator:
     """Sums the confusion counts of many grids; :meth:`result` gives the dataset metrics."""
 
-    confusion: np.ndarray = field(default_factory=lambda: np.zeros((_NUM_LABELS, _NUM_LABELS), np.int64))
+    confusion: np.ndarray = field(default_factory=lambda: np.zeros((OCC_NUM_CLASSES, OCC_NUM_CLASSES), np.int64))
     geometry: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))  # tp, fp, fn
     num_voxels: int = 0
 
@@ -73,12 +70,12 @@ class OccupancyAccumulator:
         if mask is not None:
             valid &= np.asarray(mask, bool).ravel()
         pred, gt = pred[valid], gt[valid]
-        if pred.size and (pred.min() < 0 or pred.max() >= _NUM_LABELS):
-            raise ValueError(f"predicted labels must lie in 0..{_NUM_LABELS - 1}, got {pred.min()}..{pred.max()}")
+        if pred.size and (pred.min() < 0 or pred.max() >= OCC_NUM_CLASSES):
+            raise ValueError(f"predicted labels must lie in 0..{OCC_NUM_CLASSES - 1}, got {pred.min()}..{pred.max()}")
         self.num_voxels += int(gt.size)
         known = gt != OCC_UNKNOWN
-        self.confusion += np.bincount(gt[known] * _NUM_LABELS + pred[known],
-                                      minlength=_NUM_LABELS * _NUM_LABELS).reshape(_NUM_LABELS, _NUM_LABELS)
+        self.confusion += np.bincount(gt[known] * OCC_NUM_CLASSES + pred[known],
+                                      minlength=OCC_NUM_CLASSES * OCC_NUM_CLASSES).reshape(OCC_NUM_CLASSES, OCC_NUM_CLASSES)
         gt_occ = gt != OCC_EMPTY
         pred_occ = (pred != OCC_EMPTY) & (pred != OCC_NOISE)
         self.geometry += np.array([(gt_occ & pred_occ).sum(), (~gt_occ & pred_occ).sum(),
@@ -92,16 +89,12 @@ class OccupancyAccumulator:
 
     def result(self) -> OccupancyResult:
         """Metrics over everything added so far."""
-        tp = np.diag(self.confusion).astype(np.float64)
-        union = self.confusion.sum(0) + self.confusion.sum(1) - tp
-        per_class = {OCC_CLASSES[c]: float(tp[c] / union[c]) if union[c] > 0 else float("nan")
-                     for c in SEMANTIC_CLASSES}
+        tp = np.diag(self.confusion)
+        per_class = class_iou(tp, self.confusion.sum(0) - tp, self.confusion.sum(1) - tp)
         present = [v for v in per_class.values() if not np.isnan(v)]
         g_tp, g_fp, g_fn = (int(v) for v in self.geometry)
-        denom = g_tp + g_fp + g_fn
         return OccupancyResult(miou=float(np.mean(present)) if present else float("nan"),
-                               iou=g_tp / denom if denom else float("nan"),
-                               per_class=per_class, num_voxels=self.num_voxels)
+                               iou=iou(g_tp, g_fp, g_fn), per_class=per_class, num_voxels=self.num_voxels)
 
 
 def occupancy_metrics(pred: np.ndarray, gt: np.ndarray, mask: Optional[np.ndarray] = None) -> OccupancyResult:
