@@ -23,11 +23,14 @@ def peak_rss_mb() -> float:
 
 def label_groups(rng: np.random.Generator, sem: np.ndarray, flow: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
     """One sample's label files (the label store's names, dtypes and shapes) around ``sem``/``flow``."""
+    # Imported here: bench/model.py imports this module before the repository is on sys.path.
+    from datatools.classes import OCC_EMPTY
+
     shape = sem.shape
     n, m = 40, 30
     return {
         "labels": {"semantics": sem, "mask_lidar": (rng.random(shape) < 0.4).astype(np.uint8),
-                   "mask_camera": (sem != 17).astype(np.uint8), "flow": flow},
+                   "mask_camera": (sem != OCC_EMPTY).astype(np.uint8), "flow": flow},
         "future": {"future_tokens": np.array(["f" * 32] * 6, "<U32"), "future_valid": np.ones(6, np.uint8),
                    "future_ego_from_ego": np.tile(np.eye(4), (6, 1, 1)),
                    "future_semantics": np.stack([np.roll(sem, 2 * k, 0) for k in range(6)])},

@@ -47,7 +47,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from datatools.classes import OCC_CLASSES  # noqa: E402
+from datatools.classes import OCC_CLASSES, OCC_EMPTY, OCC_NOISE  # noqa: E402
 from datatools.nuscenes_source import NuScenesSource  # noqa: E402
 from datatools.synth import SynthConfig, generate  # noqa: E402
 from labels.aggregate import aggregate_scene  # noqa: E402
@@ -97,8 +97,8 @@ class _Tally:
         n = (pred == DRIVEABLE).sum(axis=2)
         self.thick += int((n >= 3).sum())
         self.road_cols += int((n > 0).sum())
-        self.class0 += int((pred == 0).sum())
-        self.occupied += int((pred != 17).sum())
+        self.class0 += int((pred == OCC_NOISE).sum())
+        self.occupied += int((pred != OCC_EMPTY).sum())
         if detail is not None:
             self.detailed = True
             self.unreached += int(((detail.classes == 0) & np.isnan(detail.travel)).sum())

@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import label_groups  # noqa: E402
 
+from datatools.classes import OCC_EMPTY  # noqa: E402
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from datatools.supervision import SUPERVISION_FLAGS  # noqa: E402
 from model.loader import StreamConfig, build_loader  # noqa: E402
@@ -52,7 +53,7 @@ MODELS = {"paper": (896, 1600), "tiny": (96, 160)}
 def _label_arrays(rng: np.random.Generator) -> dict[str, dict[str, np.ndarray]]:
     """One sample's label files with the label store's dtypes and shapes and some structure."""
     shape = DEFAULT_GRID.shape
-    sem = np.full(shape, 17, np.uint8)
+    sem = np.full(shape, OCC_EMPTY, np.uint8)
     sem[:, :, :6] = 11
     for x, y in rng.integers(10, 190, (30, 2)):
         sem[x:x + 9, y:y + 4, 6:10] = rng.choice([4, 7, 10])

@@ -27,6 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from datatools.classes import OCC_EMPTY  # noqa: E402
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from datatools.nuscenes_source import NuScenesSource  # noqa: E402
 from labels.extras import SceneExtras  # noqa: E402
@@ -64,7 +65,7 @@ def real_keyframe(repeats: int, work: Path) -> dict:
     views = [CameraView(c.intrinsic, kf.ego_from_global @ c.global_from_cam, c.width, c.height)
              for c in kf.cameras.values()]
     lidar, t_lidar = _timed(lambda: lidar_visibility(pts_ego, kf.ego_from_lidar[:3, 3], DEFAULT_GRID), repeats)
-    occ = sem != 17
+    occ = sem != OCC_EMPTY
     cam, t_cam = _timed(lambda: camera_visibility(occ, views, DEFAULT_GRID), repeats)
     return {"lidar_rays": int(len(pts_ego)), "camera_rays": int(sum(len(camera_rays(v, DEFAULT_GRID)[1]) for v in views)),
             "occupied_voxels": int(occ.sum()), "mask_lidar_voxels": int(lidar.sum()),

@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import label_groups  # noqa: E402
 
+from datatools.classes import OCC_EMPTY  # noqa: E402
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from datatools.nuscenes_source import NuScenesSource  # noqa: E402
 from datatools.records import CAMERA_CHANNELS  # noqa: E402
@@ -56,7 +57,7 @@ def _world(work: Path, scenes: int, samples: int) -> Path:
 def _label_arrays(rng: np.random.Generator) -> dict[str, dict[str, np.ndarray]]:
     """One sample's label groups with the label store's dtypes and shapes and a plausible structure."""
     shape = DEFAULT_GRID.shape
-    sem = np.full(shape, 17, np.uint8)
+    sem = np.full(shape, OCC_EMPTY, np.uint8)
     sem[:, :, :6] = 11
     sem[:, :, 6:9][rng.random((shape[0], shape[1], 3)) < 0.08] = 15
     for x, y in rng.integers(10, 190, (30, 2)):

@@ -25,6 +25,8 @@ from datatools.iou import class_iou, iou
 
 __all__ = ["QualityCounts", "QualityScore", "count_labels", "score_labels"]
 
+_ID_SLOTS = SEMANTIC_CLASSES[-1] + 1  # per-class counts are indexed by id: 0 unused, 1..16
+
 
 @dataclass(frozen=True)
 class QualityCounts:
@@ -49,7 +51,7 @@ class QualityCounts:
 
     @classmethod
     def zero(cls) -> QualityCounts:
-        z = np.zeros(OCC_EMPTY, np.int64)  # ids 0..16
+        z = np.zeros(_ID_SLOTS, np.int64)
         return cls(0, 0, 0, z, z.copy(), z.copy())
 
     def score(self) -> QualityScore:
@@ -111,11 +113,11 @@ def count_labels(pred: np.ndarray, truth: np.ndarray, mask: Optional[np.ndarray]
     fn = int(np.count_nonzero(~po & to))
     p = pred.astype(np.int64).ravel()
     t = truth.astype(np.int64).ravel()
-    p[(p < 1) | (p >= OCC_EMPTY)] = 0  # only the semantic classes 1..16 are counted per class
-    t[(t < 1) | (t >= OCC_EMPTY)] = 0
-    both = np.bincount(p[(p == t) & (p > 0)], minlength=OCC_EMPTY)[:OCC_EMPTY]
-    pc = np.bincount(p[p > 0], minlength=OCC_EMPTY)[:OCC_EMPTY]
-    tc = np.bincount(t[t > 0], minlength=OCC_EMPTY)[:OCC_EMPTY]
+    p[(p < 1) | (p >= _ID_SLOTS)] = 0  # only the semantic classes are counted per class
+    t[(t < 1) | (t >= _ID_SLOTS)] = 0
+    both = np.bincount(p[(p == t) & (p > 0)], minlength=_ID_SLOTS)[:_ID_SLOTS]
+    pc = np.bincount(p[p > 0], minlength=_ID_SLOTS)[:_ID_SLOTS]
+    tc = np.bincount(t[t > 0], minlength=_ID_SLOTS)[:_ID_SLOTS]
     return QualityCounts(tp, fp, fn, both.astype(np.int64), (pc - both).astype(np.int64), (tc - both).astype(np.int64))
 
 

@@ -35,6 +35,7 @@ from datatools.atomic_io import (
     write_npy_atomic,
     write_npz_atomic,
 )
+from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from datatools.geometry import invert_transform
 from datatools.grid import SURROUNDOCC_GRID
@@ -378,7 +379,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
             write_npy_atomic(path, array)
             export_paths[name] = path.relative_to(task.out).as_posix()
         t_write += time.perf_counter() - t3
-        occupied = int((semantics != 17).sum())
+        occupied = int((semantics != OCC_EMPTY).sum())
         samples.append(SampleResult(kf.token, kf.index, kf.timestamp, f"{task.scene}/{kf.token}/{LABELS_FILE}",
                                     flags, reasons, occupied, export_paths, agg.heights.at(kf.lidar.timestamp)))
     samples.sort(key=lambda s: s.index)

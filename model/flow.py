@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from datatools.classes import OCC_DYNAMIC
-from model.gaussians import GaussianSet
+from model.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet
 
 __all__ = ["FlowOutput", "FlowHead", "dynamic_mask", "future_representations"]
 
@@ -41,7 +41,7 @@ class FlowOutput:
 def dynamic_mask(gs: GaussianSet) -> Tensor:
     """``(B, N)`` bool: the Gaussian's most probable class (id = channel + 1) is dynamic."""
     ids = gs.semantics.argmax(dim=-1) + 1
-    dyn = torch.zeros(17, dtype=torch.bool, device=ids.device)
+    dyn = torch.zeros(NUM_SEMANTIC_CLASSES + 1, dtype=torch.bool, device=ids.device)  # ids 0..16
     dyn[list(OCC_DYNAMIC)] = True
     return dyn[ids]
 

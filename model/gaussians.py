@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from datatools.classes import SEMANTIC_CLASSES
 from datatools.grid import GridSpec
 from model.quaternion import (
     full_precision,
@@ -32,7 +33,7 @@ from model.quaternion import (
 
 __all__ = ["GaussianSet", "NUM_SEMANTIC_CLASSES", "uniform_unit_means", "PriorAnchors", "anchors_from_prior"]
 
-NUM_SEMANTIC_CLASSES = 16
+NUM_SEMANTIC_CLASSES = len(SEMANTIC_CLASSES)
 """Gaussian semantic channels: occupancy ids 1..16 (channel ``c`` is id ``c + 1``)."""
 
 

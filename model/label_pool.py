@@ -17,9 +17,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
 from datatools.supervision import OCC_UNKNOWN
 
 __all__ = ["pool_labels", "pool_factor"]
+
+_UNKNOWN_BIN = OCC_NUM_CLASSES  # ids 0..17 take bins 0..17, 255 the bin after them
 
 
 def pool_factor(label_shape: tuple[int, ...], pred_shape: tuple[int, ...]) -> tuple[int, int, int]:
@@ -49,14 +52,14 @@ def pool_labels(labels: Tensor, valid: Tensor, factor: tuple[int, int, int]) -> 
     perm = list(range(nd)) + [nd, nd + 2, nd + 4, nd + 1, nd + 3, nd + 5]
     blocks = blocks.permute(*perm).reshape(*lead, x // fx, y // fy, z // fz, fx * fy * fz)
     # Histogram of each block over 19 bins: ids 0..17 and 255 -> bin 18.
-    bins = torch.where(blocks == OCC_UNKNOWN, torch.full_like(blocks, 18), blocks.clamp(0, 17))
-    hist = torch.zeros(*blocks.shape[:-1], 19, dtype=torch.int32, device=labels.device)
+    bins = torch.where(blocks == OCC_UNKNOWN, torch.full_like(blocks, _UNKNOWN_BIN), blocks.clamp(0, OCC_EMPTY))
+    hist = torch.zeros(*blocks.shape[:-1], _UNKNOWN_BIN + 1, dtype=torch.int32, device=labels.device)
     hist.scatter_add_(-1, bins, torch.ones_like(bins, dtype=torch.int32))
-    known = hist[..., 1:17]
+    known = hist[..., 1:OCC_EMPTY]
     best_count, best = known.max(dim=-1)          # first maximum: ties go to the lower id
     out = torch.zeros(best.shape, dtype=torch.int64, device=labels.device)
-    out = torch.where(hist[..., 17] > 0, torch.full_like(out, 17), out)
-    out = torch.where(hist[..., 18] > 0, torch.full_like(out, OCC_UNKNOWN), out)
+    out = torch.where(hist[..., OCC_EMPTY] > 0, torch.full_like(out, OCC_EMPTY), out)
+    out = torch.where(hist[..., _UNKNOWN_BIN] > 0, torch.full_like(out, OCC_UNKNOWN), out)
     out = torch.where(best_count > 0, best.to(torch.int64) + 1, out)
     vblocks = valid.reshape(*lead, x // fx, fx, y // fy, fy, z // fz, fz).permute(*perm)
     pooled_valid = vblocks.reshape(*lead, x // fx, y // fy, z // fz, -1).any(-1)

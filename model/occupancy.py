@@ -18,12 +18,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from datatools.classes import OCC_EMPTY, SEMANTIC_CLASSES
+
 __all__ = ["occupancy_log_probs", "occupancy_classes", "EMPTY_CHANNEL", "NUM_OCC_CHANNELS"]
 
-EMPTY_CHANNEL = 16
+EMPTY_CHANNEL = OCC_EMPTY - 1
 """Channel of the empty class (id 17) in the 17-channel outputs."""
 
-NUM_OCC_CHANNELS = 17
+NUM_OCC_CHANNELS = len(SEMANTIC_CLASSES) + 1
+"""Output channels: the semantic classes, then empty."""
 
 
 def occupancy_log_probs(field: Tensor, eps: float = 1e-4) -> Tensor:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from datatools.classes import OCC_EMPTY
 from datatools.supervision import OCC_UNKNOWN
 from model.occupancy import EMPTY_CHANNEL, NUM_OCC_CHANNELS
 
@@ -62,7 +63,7 @@ def occupancy_loss(log_probs: Tensor, labels: Tensor, valid: Tensor, class_weigh
     class_weights = class_weights.to(lp.dtype)
     ces, lovs, has = [], [], []
     for i in range(b):
-        known = val[i] & (lab[i] >= 1) & (lab[i] <= 17)
+        known = val[i] & (lab[i] >= 1) & (lab[i] <= OCC_EMPTY)
         geom = val[i] & (lab[i] == OCC_UNKNOWN)
         target = lab[i][known] - 1
         lp_known = lp[i][known]
@@ -140,8 +141,8 @@ def class_weights_from_counts(counts: list[int] | tuple[int, ...], c: float = 1.
     Returns:
         17 weights.
     """
-    if len(counts) != 17:
-        raise ValueError(f"need 17 counts (classes 1..16, empty), got {len(counts)}")
+    if len(counts) != NUM_OCC_CHANNELS:
+        raise ValueError(f"need {NUM_OCC_CHANNELS} counts (classes 1..16, empty), got {len(counts)}")
     total = float(sum(counts))
     if total <= 0:
         raise ValueError("counts sum to zero")

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from datatools.boxes import points_in_boxes
-from datatools.classes import DETECTION_CLASSES
+from datatools.classes import DETECTION_CLASSES, OCC_EMPTY
 from datatools.grid import GridSpec
 from model.batch import Batch, Supervision
 from model.config import GaussianADConfig
@@ -70,7 +70,7 @@ def _label_points(p: np.ndarray, centers: np.ndarray, sizes: np.ndarray, yaws: n
                   classes: np.ndarray, voxel_z: float) -> np.ndarray:
     """Occupancy ids of voxel centres ``p`` ``(P, 3)`` (world = current ego frame, voxels ``voxel_z``
     m tall) for objects at given poses: the ground is the layer whose voxels hold z = 0."""
-    lab = np.full(len(p), 17, np.int64)
+    lab = np.full(len(p), OCC_EMPTY, np.int64)
     ay = np.abs(p[:, 1])
     half = voxel_z / 2
     ground = (p[:, 2] >= -half) & (p[:, 2] < half)

@@ -68,6 +68,7 @@ from model.distributed import (
 )
 from model.gaussianad import build_model, compute_losses
 from model.loader import DataSource, StreamConfig, build_loader
+from model.occupancy import NUM_OCC_CHANNELS
 from model.schedule import CosineSchedule, bounded_warmup
 from model.temporal import TemporalFrame, TemporalState
 from model.train_config import TrainConfig, train_config_from_dict
@@ -231,7 +232,7 @@ def _class_weighted(run: TrainRun, ck: Optional[Checkpoint], ctx: DistContext) -
         return dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss,
                                                                  occ_class_weights=saved.loss.occ_class_weights))
     mine = run.data.urls[ctx.rank::ctx.world_size]
-    local = occupancy_label_counts(mine, cfg.loss.use_camera_mask) if mine else (0,) * 17
+    local = occupancy_label_counts(mine, cfg.loss.use_camera_mask) if mine else (0,) * NUM_OCC_CHANNELS
     counts = all_reduce_sum(torch.tensor(local, dtype=torch.float64, device=ctx.device)).cpu()
     return with_class_weights_from_counts(cfg, [int(c) for c in counts.tolist()], run.data.description)
 

@@ -12,6 +12,7 @@ from typing import Optional
 
 import numpy as np
 
+from datatools.classes import OCC_EMPTY
 from datatools.grid import GridSpec
 from datatools.supervision import SUPERVISION_FLAGS
 
@@ -22,16 +23,16 @@ def label_arrays(token: str, grid: GridSpec, seed: int = 0) -> dict[str, dict[st
     """File stem -> arrays of one sample, every group and every optional array present."""
     rng = np.random.default_rng([seed, int(token[:8], 16) if token[:8].isalnum() else 0])
     shape = grid.shape
-    sem = np.full(shape, 17, np.uint8)
+    sem = np.full(shape, OCC_EMPTY, np.uint8)
     sem[:, :, 0] = 11
     blocks = rng.integers(0, [shape[0], shape[1]], size=(20, 2))
     for x, y in blocks:
-        sem[x:x + 3, y:y + 3, 1:4] = rng.integers(1, 17)
+        sem[x:x + 3, y:y + 3, 1:4] = rng.integers(1, OCC_EMPTY)
     flow = np.zeros((*shape, 3), np.float16)
     flow[sem == 4] = np.float16(0.75)
     n, m, f = 5, 3, 6
     return {
-        "labels": {"semantics": sem, "mask_lidar": (sem != 17).astype(np.uint8),
+        "labels": {"semantics": sem, "mask_lidar": (sem != OCC_EMPTY).astype(np.uint8),
                    "mask_camera": (sem == 11).astype(np.uint8), "flow": flow},
         "future": {"future_tokens": np.array([f"{token[:8]}{k:024d}" for k in range(f)], dtype="<U32"),
                    "future_valid": np.array([1, 1, 1, 1, 0, 0], np.uint8),

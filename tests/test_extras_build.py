@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from datatools.classes import OCC_EMPTY
+
 
 @pytest.mark.slow
 def test_build_occ_writes_the_extra_groups_with_flags_and_reasons(realdata_dir, tmp_path):
@@ -24,7 +26,7 @@ def test_build_occ_writes_the_extra_groups_with_flags_and_reasons(realdata_dir, 
     folder = out / "scene-0001" / token
     with np.load(folder / "labels.npz", allow_pickle=False) as z:
         assert z.files == ["semantics", "mask_lidar", "mask_camera"]  # no flow: nothing to derive it from
-        occupied = z["semantics"] != 17
+        occupied = z["semantics"] != OCC_EMPTY
         assert z["mask_camera"][occupied].mean() > 0.2 and z["mask_lidar"][occupied].mean() > 0.3
     assert sorted(p.name for p in folder.iterdir()) == ["agents.npz", "labels.npz", "trajectory.npz"]
     manifest = json.loads((out / "manifest.json").read_text())

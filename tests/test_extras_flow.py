@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from datatools.boxes import Boxes3D
+from datatools.classes import OCC_EMPTY
 from datatools.geometry import yaw_to_matrix
 from datatools.grid import GridSpec
 from labels.flow import MOTION_FROM_NEXT, MOTION_FROM_VELOCITY, MOTION_UNKNOWN, box_motion, occupancy_flow
@@ -24,7 +25,7 @@ def _boxes(center, size, yaw, velocity=None, instance=None, label=4) -> Boxes3D:
 
 def _world(boxes: Boxes3D) -> np.ndarray:
     """A road (class 11) layer plus every voxel whose centre is inside a box (class 4)."""
-    sem = np.full(GRID.shape, 17, np.uint8)
+    sem = np.full(GRID.shape, OCC_EMPTY, np.uint8)
     sem[:, :, 3] = 11  # z in [-0.5, 0)
     centres = GRID.voxel_centers().reshape(-1, 3)
     for b in range(len(boxes)):
@@ -75,7 +76,7 @@ def test_flow_is_scaled_to_half_a_second_and_falls_back_to_the_velocity():
 
 def test_voxels_just_outside_a_box_face_still_belong_to_it_but_static_classes_never_do():
     box = _boxes([0.0, 0.0, 0.75], [2.0, 2.0, 1.5], 0.0, velocity=[[2.0, 0.0]])
-    sem = np.full(GRID.shape, 17, np.uint8)
+    sem = np.full(GRID.shape, OCC_EMPTY, np.uint8)
     near = GRID.points_to_index(np.array([[1.2, 0.1, 0.7]]))[0]  # centre 0.25 m outside the front face
     far = GRID.points_to_index(np.array([[1.7, 0.1, 0.7]]))[0]
     wall = GRID.points_to_index(np.array([[0.2, 0.2, 0.7]]))[0]
@@ -98,7 +99,7 @@ def test_flow_of_the_real_sequence_follows_the_annotated_boxes(realdata_dir):
     dt = (nx.lidar.timestamp - kf.lidar.timestamp) / 1e6
     motion = box_motion(now, nxt, dt)
     grid = GridSpec()
-    sem = np.full(grid.shape, 17, np.uint8)
+    sem = np.full(grid.shape, OCC_EMPTY, np.uint8)
     inside = grid.contains(now.center)
     idx = grid.points_to_index(now.center[inside])
     sem[idx[:, 0], idx[:, 1], idx[:, 2]] = 4  # one voxel at each box centre

@@ -6,6 +6,7 @@ import numpy as np
 from _extras_world import arc_path, keyframes_on_path
 from scipy.ndimage import binary_dilation
 
+from datatools.classes import OCC_EMPTY
 from datatools.geometry import invert_transform, make_transform, yaw_to_matrix
 from datatools.grid import GridSpec
 from labels.future import future_labels, resample_semantics
@@ -16,7 +17,7 @@ GRID = GridSpec((-20.0, -20.0, -2.0), (20.0, 20.0, 4.0), (0.5, 0.5, 0.5))
 def _static_world(global_pts: np.ndarray) -> np.ndarray:
     """Class of a static town at global points ``(N, 3)``: ground layer, two buildings, a pole row."""
     x, y, z = global_pts[:, 0], global_pts[:, 1], global_pts[:, 2]
-    cls = np.full(len(global_pts), 17, np.uint8)
+    cls = np.full(len(global_pts), OCC_EMPTY, np.uint8)
     ground = (z >= -0.5) & (z < 0.0)
     cls[ground] = np.where(np.abs(y - 205.0) < 6.0, 11, 13)[ground]
     building = ((x > 105) & (x < 118) & (y > 213) & (y < 222) & (z < 3.5)) | (
@@ -42,13 +43,13 @@ def test_warping_a_static_future_back_reproduces_the_current_label_within_one_vo
     assert fut.valid.tolist() == [1] * 6
     assert fut.tokens.tolist() == [k.token for k in kfs[1:7]]
     ball = np.ones((3, 3, 3), bool)
-    cur_occ = (sems[0] != 17)
+    cur_occ = (sems[0] != OCC_EMPTY)
     for k in range(6):
         np.testing.assert_allclose(fut.ego_from_future[k], kfs[0].ego_from_global @ kfs[k + 1].global_from_ego)
         warped = fut.semantics[k]
         known = warped != 0
         assert known.mean() > 0.5  # the ego moved up to 15 m and turned: most of the grid overlaps
-        w_occ = known & (warped != 17)
+        w_occ = known & (warped != OCC_EMPTY)
         # every occupied warped voxel has an occupied current voxel within one voxel, and back
         assert np.all(binary_dilation(cur_occ, ball)[w_occ])
         inner = cur_occ & ~binary_dilation(~known, ball)
@@ -57,7 +58,7 @@ def test_warping_a_static_future_back_reproduces_the_current_label_within_one_vo
         both = w_occ & cur_occ
         assert (warped[both] == sems[0][both]).mean() > 0.97
     # a moved frame really is different: comparing unwarped grids fails
-    assert not np.all(binary_dilation(cur_occ, ball)[sems[4] != 17])
+    assert not np.all(binary_dilation(cur_occ, ball)[sems[4] != OCC_EMPTY])
 
 
 def test_steps_past_the_end_or_without_occupancy_are_invalid_with_a_reason():
@@ -94,7 +95,7 @@ def test_resampling_is_exact_for_whole_voxel_shifts_and_ignores_what_falls_outsi
 
 
 def test_a_one_voxel_pole_survives_resampling_into_a_rotated_frame():
-    sem = np.full(GRID.shape, 17, np.uint8)
+    sem = np.full(GRID.shape, OCC_EMPTY, np.uint8)
     sem[:, :, 3] = 11
     poles = [(47, 52), (60, 33), (20, 70), (55, 55)]
     for i, j in poles:

@@ -11,7 +11,7 @@ from scipy.ndimage import binary_dilation
 from shapely.geometry import LineString, Point, Polygon
 
 from datatools.boxes import points_in_boxes
-from datatools.classes import MAP_CLASSES, OCC_DYNAMIC
+from datatools.classes import MAP_CLASSES, OCC_DYNAMIC, OCC_EMPTY
 from datatools.geometry import yaw_to_matrix
 from datatools.grid import DEFAULT_GRID
 from datatools.nuscenes_source import NuScenesSource
@@ -43,7 +43,7 @@ def _scan_grid(src, kf) -> np.ndarray:
     """A stand-in occupancy: the voxels holding the keyframe's own returns (class unknown, 255)."""
     pts = src.load_points(kf.lidar, "ego")[:, :3]
     pts = pts[np.abs(pts).max(axis=1) > 3.0]
-    sem = np.full(DEFAULT_GRID.shape, 17, np.uint8)
+    sem = np.full(DEFAULT_GRID.shape, OCC_EMPTY, np.uint8)
     idx = DEFAULT_GRID.voxelize(pts)
     sem[idx[:, 0], idx[:, 1], idx[:, 2]] = 255
     return sem
@@ -130,7 +130,7 @@ def test_synthetic_flags_schema_and_masks(synth):
             _check_schema(ex)
         cam = extras[0].label_arrays["mask_camera"]
         lid = extras[0].label_arrays["mask_lidar"]
-        occ = truth[0]["semantics"] != 17
+        occ = truth[0]["semantics"] != OCC_EMPTY
         r = np.linalg.norm(DEFAULT_GRID.voxel_centers()[..., :2], axis=-1)
         ring = occ & (r > 6.0) & (r < 20.0)
         # cameras and LiDAR see most occupied surface a few metres out, and nothing below the ground
@@ -172,7 +172,7 @@ def test_synthetic_flow_is_the_analytic_velocity_times_half_a_second(synth, synt
             annotated[tuple(idx[inside].T)] = True
             assert annotated.sum() > 200
             assert (annotated & mine).sum() >= 0.95 * annotated.sum()
-            static = truth[i]["semantics"] != 17
+            static = truth[i]["semantics"] != OCC_EMPTY
             static &= ~np.isin(truth[i]["semantics"], AGENT_CLASSES)
             assert not np.any(flow[static])
 
@@ -189,10 +189,10 @@ def test_synthetic_future_reproduces_the_static_scene_within_one_voxel(synth):
         warped = fut["future_semantics"][k]
         known = warped != 0
         moving = binary_dilation(agents_now | np.isin(warped, AGENT_CLASSES), ball, iterations=2)
-        w_static = known & (warped != 17) & ~moving
-        c_static = (cur != 17) & ~moving & ~binary_dilation(~known, ball)
-        assert np.all(binary_dilation(cur != 17, ball)[w_static])
-        assert np.all(binary_dilation(known & (warped != 17), ball)[c_static])
+        w_static = known & (warped != OCC_EMPTY) & ~moving
+        c_static = (cur != OCC_EMPTY) & ~moving & ~binary_dilation(~known, ball)
+        assert np.all(binary_dilation(cur != OCC_EMPTY, ball)[w_static])
+        assert np.all(binary_dilation(known & (warped != OCC_EMPTY), ball)[c_static])
         np.testing.assert_allclose(fut["future_ego_from_ego"][k], kfs[0].ego_from_global @ kfs[k + 1].global_from_ego)
 
 

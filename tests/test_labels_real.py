@@ -13,6 +13,7 @@ from scipy.ndimage import binary_dilation
 from typer.testing import CliRunner
 
 from datatools.boxes import points_in_boxes
+from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
 from datatools.geometry import transform_points
 from datatools.grid import SURROUNDOCC_GRID
 from datatools.nuscenes_source import NuScenesSource
@@ -68,12 +69,12 @@ def test_real_sequence_default_mode_with_surroundocc_export(realdata_dir, sequen
         # the two grids describe the same surfaces: export voxels land on occupied native voxels
         idx = grid.points_to_index(_export_in_ego(src, rows, kf))
         ok = grid.valid_index(idx)
-        hit = sem[idx[ok, 0], idx[ok, 1], idx[ok, 2]] != 17
+        hit = sem[idx[ok, 0], idx[ok, 1], idx[ok, 2]] != OCC_EMPTY
         near = hit.mean()
         assert near > 0.6, near
     # semantics: the ground layer is mostly driveable surface, and cars sit in the car boxes
     sem = np.load(out / manifest["samples"][5]["path"])["semantics"]
-    counts = np.bincount(sem[sem != 17], minlength=18)
+    counts = np.bincount(sem[sem != OCC_EMPTY], minlength=OCC_NUM_CLASSES)
     assert counts[11] > 3000 and counts[4] > 100
     ann = src.annotations(kfs[5].lidar, kfs[5].ego_from_global)
     cars = ann.boxes[ann.boxes.label == 4]
@@ -99,8 +100,8 @@ def test_real_sequence_faithful_mode_matches_surroundoccs_counts(realdata_dir, s
                          tmp_path / "as_given", workers=1, keyframe_limit=1, extras=False, progress=False)
     default = np.load(tmp_path / "as_given" / as_given.scenes[0].samples[0].path)["semantics"]
     faithful = np.load(out / sample.path)["semantics"]
-    near_default = binary_dilation(default != 17, np.ones((3, 3, 3), bool))
-    covered = near_default[faithful != 17].mean()
+    near_default = binary_dilation(default != OCC_EMPTY, np.ones((3, 3, 3), bool))
+    covered = near_default[faithful != OCC_EMPTY].mean()
     assert covered > 0.95, covered
 
 
@@ -121,7 +122,7 @@ def test_real_keyframe_without_lidarseg_gets_box_classes(realdata_dir, tmp_path)
     kf = src.keyframes("scene-0001")[0]
     ann = src.annotations(kf.lidar, kf.ego_from_global)
     grid = OccConfig().grid
-    occupied = np.argwhere((sem != 17) & (sem != 0))
+    occupied = np.argwhere((sem != OCC_EMPTY) & (sem != 0))
     owner = points_in_boxes(grid.index_to_center(occupied), ann.boxes.center, ann.boxes.size, ann.boxes.yaw)
     inside = owner >= 0
     got = sem[tuple(occupied[inside].T)]
@@ -169,6 +170,6 @@ def test_unknown_category_is_named_and_its_voxels_ignored(realdata_dir, tmp_path
     ann = src.annotations(kf.lidar, kf.ego_from_global)
     trucks = ann.boxes[ann.category == "vehicle.hovertruck"]
     grid = OccConfig().grid
-    occ = np.argwhere(sem != 17)
+    occ = np.argwhere(sem != OCC_EMPTY)
     owner = points_in_boxes(grid.index_to_center(occ), trucks.center, trucks.size, trucks.yaw)
     assert (owner >= 0).sum() > 20 and (sem[tuple(occ[owner >= 0].T)] == 0).mean() > 0.9

@@ -16,6 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 from datatools.boxes import points_in_boxes
+from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN
@@ -158,7 +159,7 @@ def test_scene_without_lidarseg_gets_box_classes_and_unknown_static(synth_root, 
         assert sample.flags["occupancy"] and not sample.flags["occupancy_semantics"]
         assert "no lidarseg" in sample.reasons["occupancy_semantics"]
         sem = np.load(out / sample.path)["semantics"]
-        assert set(np.unique(sem)) <= {0, 17, OCC_UNKNOWN} | set(range(1, 11))  # only box classes are named
+        assert set(np.unique(sem)) <= {0, OCC_EMPTY, OCC_UNKNOWN} | set(range(1, 11))  # only box classes are named
         assert (sem == OCC_UNKNOWN).sum() > 5000
         kf = src.keyframe(sample.token)
         ann = src.annotations(kf.lidar, kf.ego_from_global)

@@ -13,6 +13,7 @@ import pytest
 
 from datatools.atomic_io import npz_bytes, remove_stale_temporaries, write_npz_atomic
 from datatools.boxes import Boxes3D
+from datatools.classes import OCC_EMPTY
 from datatools.grid import DEFAULT_GRID, GridSpec
 from datatools.supervision import OCC_UNKNOWN
 from labels.aggregate import enlarged_boxes
@@ -139,15 +140,15 @@ def test_semantics_nearest_labelled_point_with_a_cap():
     np.testing.assert_array_equal(got, [15, 11, 0, 4, OCC_UNKNOWN])
     grid = semantics_grid(np.array([[0, 0, 0], [1, 1, 1]]), np.array([4, 0], np.uint8),
                           GridSpec((0, 0, 0), (2, 2, 2), (1, 1, 1)))
-    assert grid[0, 0, 0] == 4 and grid[1, 1, 1] == 0 and (grid == 17).sum() == 6
+    assert grid[0, 0, 0] == 4 and grid[1, 1, 1] == 0 and (grid == OCC_EMPTY).sum() == 6
 
 
 def test_quality_scores_on_known_grids():
-    truth = np.full((4, 4, 2), 17, np.uint8)
+    truth = np.full((4, 4, 2), OCC_EMPTY, np.uint8)
     truth[0, :, 0] = 11          # 4 road voxels
     truth[1, 0, 1] = 4           # 1 car voxel
     pred = truth.copy()
-    pred[0, 3, 0] = 17           # one road missed
+    pred[0, 3, 0] = OCC_EMPTY           # one road missed
     pred[3, 3, 1] = 15           # one false manmade
     pred[1, 0, 1] = 0            # car voxel occupied but ignored
     s = score_labels(pred, truth)
@@ -163,7 +164,7 @@ def test_quality_scores_on_known_grids():
 
 
 def test_surroundocc_export_rows_and_name(tmp_path):
-    sem = np.full((200, 200, 16), 17, np.uint8)
+    sem = np.full((200, 200, 16), OCC_EMPTY, np.uint8)
     sem[10, 20, 3] = 4
     sem[11, 20, 3] = 0
     sem[12, 20, 3] = OCC_UNKNOWN

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from datatools.classes import OCC_EMPTY
 from model.evaluate import BaselineReport, EvalReport, format_table
 from model.metrics.baselines import (
     constant_velocity_plan,
@@ -98,11 +99,11 @@ def _plan(l2: float):
 
 
 def _report(model_iou_voxels: int, model_l2: float) -> EvalReport:
-    gt = np.full((4, 4, 2), 17, np.uint8)
+    gt = np.full((4, 4, 2), OCC_EMPTY, np.uint8)
     gt[:, :, 0] = 11
     prior = gt.copy()
-    prior[0, :, 0] = 17                       # the prior misses 4 of 16 ground voxels
-    model = np.full_like(gt, 17)
+    prior[0, :, 0] = OCC_EMPTY                       # the prior misses 4 of 16 ground voxels
+    model = np.full_like(gt, OCC_EMPTY)
     i, j = np.unravel_index(np.arange(model_iou_voxels), (4, 4))
     model[i, j, 0] = 11                       # the first ground voxels
     base = BaselineReport("train", 3, 3, occupancy_metrics(prior, gt), None, None, None, _plan(1.0), _plan(2.0))

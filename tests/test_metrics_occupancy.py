@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from datatools.classes import OCC_EMPTY
 from model.metrics.forecasting import ForecastAccumulator
 from model.metrics.occupancy import OccupancyAccumulator, occupancy_metrics
 
-EMPTY, CAR, ROAD = 17, 4, 11
+EMPTY, CAR, ROAD = OCC_EMPTY, 4, 11
 
 
 def _scene() -> np.ndarray:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from datatools.boxes import points_in_boxes
+from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from datatools.supervision import SUPERVISION_FLAGS
 from model.batch import TENSOR_FIELDS, Batch, Supervision
@@ -80,7 +81,7 @@ def test_synthetic_labels_agree_with_boxes_and_poses(cfg, batch):
         lateral = float(batch.ego_future[b, -1, 1])
         expect = 1 if lateral > 2 else (0 if lateral < -2 else 2)
         assert int(batch.command[b]) == expect
-    assert (batch.occ_semantics == 0).any() and (batch.occ_semantics == 17).any()
+    assert (batch.occ_semantics == 0).any() and (batch.occ_semantics == OCC_EMPTY).any()
     assert not batch.mask_camera.all() and batch.mask_camera.any()
 
 

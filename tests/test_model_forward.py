@@ -8,8 +8,10 @@ import dataclasses
 import pytest
 import torch
 
+from datatools.classes import OCC_EMPTY
 from model.config import build_config, tiny_config
 from model.gaussianad import FutureReference, build_model, compute_losses
+from model.occupancy import NUM_OCC_CHANNELS
 from model.pruning import semantic_confidence
 from model.testing import make_synthetic_batch
 
@@ -53,8 +55,8 @@ def test_output_shapes(tiny_step):
     cfg, _, _, out, _ = tiny_step
     h = cfg.model.heads
     x, y, z = cfg.model.grid.shape
-    assert out.occ_log_probs.shape == (1, x, y, z, 17) and out.occupancy.shape == (1, x, y, z)
-    assert int(out.occupancy.min()) >= 1 and int(out.occupancy.max()) <= 17
+    assert out.occ_log_probs.shape == (1, x, y, z, NUM_OCC_CHANNELS) and out.occupancy.shape == (1, x, y, z)
+    assert int(out.occupancy.min()) >= 1 and int(out.occupancy.max()) <= OCC_EMPTY
     assert out.waypoints.shape == (1, h.future_steps, 3)
     assert out.boxes.boxes.shape == (1, h.num_agent_queries, 7)
     assert out.boxes.futures.shape == (1, h.num_agent_queries, h.num_modes, h.future_steps, 2)

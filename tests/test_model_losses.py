@@ -10,6 +10,8 @@ import math
 import pytest
 import torch
 
+from datatools.classes import OCC_EMPTY
+from datatools.supervision import OCC_UNKNOWN
 from model.config import build_config
 from model.detection import DetectionOutput
 from model.detection_loss import detection_loss_sample, match_boxes
@@ -19,7 +21,7 @@ from model.map_loss import polyline_orders
 from model.matching import hungarian_match
 from model.motion import MotionOutput
 from model.motion_loss import motion_loss_sample
-from model.occupancy import occupancy_log_probs
+from model.occupancy import NUM_OCC_CHANNELS, occupancy_log_probs
 from model.occupancy_loss import lovasz_softmax, lovasz_softmax_reference, occupancy_loss
 from model.planning_loss import planning_loss_sample
 from model.testing import make_synthetic_batch
@@ -146,7 +148,7 @@ def test_label_pooling_rule_brute_force():
             most = max(occ.count(c) for c in occ)
             want = min(c for c in occ if occ.count(c) == most)
         else:
-            want = 255 if 255 in vals else (17 if 17 in vals else 0)
+            want = OCC_UNKNOWN if OCC_UNKNOWN in vals else (OCC_EMPTY if OCC_EMPTY in vals else 0)
         assert int(out[b, i, j, k]) == want and bool(pv[b, i, j, k]) == bool(vb.any())
 
 
@@ -224,7 +226,7 @@ def test_flow_target_is_constant_velocity_of_the_label_voxel():
     from model.flow_loss import flow_loss_sample
 
     grid = GridSpec((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), (1.0, 1.0, 1.0))
-    sem = torch.full(grid.shape, 17)
+    sem = torch.full(grid.shape, OCC_EMPTY)
     sem[2, 2, 1] = 4                                         # a car voxel around (0.5, 0.5, 0.5)
     flow = torch.zeros(*grid.shape, 3)
     flow[2, 2, 1] = torch.tensor([2.0, -1.0, 0.0])
@@ -257,9 +259,9 @@ def test_class_weights_from_counts():
 
     counts = [10] * 16 + [10_000]
     w = class_weights_from_counts(counts)
-    assert len(w) == 17 and abs(sum(w) / 17 - 1) < 1e-9
+    assert len(w) == NUM_OCC_CHANNELS and abs(sum(w) / NUM_OCC_CHANNELS - 1) < 1e-9
     assert w[16] < w[0] and w[0] == w[5]                 # frequent empty weighs less than rare classes
     cfg = build_config("tiny", {"loss.occ_class_weights": ",".join(f"{x:.6f}" for x in w)})
-    assert len(cfg.loss.occ_class_weights) == 17
+    assert len(cfg.loss.occ_class_weights) == NUM_OCC_CHANNELS
     with pytest.raises(ValueError, match="17 counts"):
         class_weights_from_counts([1, 2])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from datatools.classes import OCC_EMPTY
 from model.config import build_config
 from model.gaussianad import build_model, compute_losses
 from model.label_pool import pool_factor, pool_labels
@@ -25,10 +26,10 @@ def test_overfit_one_sample_within_a_cpu_minute():
     labels, valid = pool_labels(batch.occ_semantics, batch.mask_camera,
                                 pool_factor(batch.grid_shape, cfg.model.grid.shape))
     supervised = valid & (labels != 0)
-    occupied = (labels != 17) & supervised
+    occupied = (labels != OCC_EMPTY) & supervised
 
     def iou(occupancy: torch.Tensor) -> float:
-        pred = (occupancy != 17) & supervised
+        pred = (occupancy != OCC_EMPTY) & supervised
         return float((pred & occupied).sum()) / max(float((pred | occupied).sum()), 1.0)
 
     def l2(waypoints: torch.Tensor) -> float:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from datatools.classes import OCC_EMPTY
 from datatools.grid import GridSpec
 from model.config import build_config
 from model.evaluate import upsample_labels
@@ -22,7 +23,7 @@ GRID = GridSpec((-20.0, -20.0, -4.0), (20.0, 20.0, 4.0), (1.0, 1.0, 1.0))
 
 def _prior() -> np.ndarray:
     """A road layer (11), a kerb strip (13) and two cars (4) on GRID."""
-    labels = np.full(GRID.shape, 17, np.uint8)
+    labels = np.full(GRID.shape, OCC_EMPTY, np.uint8)
     labels[:, :, 3] = 11
     labels[:, 30:, 3] = 13
     labels[10:14, 5:7, 4:6] = 4
@@ -38,12 +39,12 @@ def test_anchors_cover_the_prior_with_its_classes_and_respect_the_budget():
     assert np.all((a.scales >= 0.25) & (a.scales <= 2.0))
     # Every anchor lies among occupied voxels: its voxel, or a neighbour, is occupied.
     idx = np.floor((a.means - np.asarray(GRID.range_min)) / 1.0).astype(int)
-    assert all((labels[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2, max(k - 1, 0):k + 2] != 17).any()
+    assert all((labels[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2, max(k - 1, 0):k + 2] != OCC_EMPTY).any()
                for i, j, k in idx)
     # A road anchor is flat, like the road.
     road = a.classes == 11
     assert np.all(a.scales[road, 2] < a.scales[road, 0])
-    assert len(anchors_from_prior(np.full(GRID.shape, 17, np.uint8), GRID, 300, 0.25, 2.0).classes) == 0
+    assert len(anchors_from_prior(np.full(GRID.shape, OCC_EMPTY, np.uint8), GRID, 300, 0.25, 2.0).classes) == 0
     with pytest.raises(ValueError, match="not on the grid"):
         anchors_from_prior(labels[:-1], GRID, 300, 0.25, 2.0)
 

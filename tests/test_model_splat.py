@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+from datatools.classes import OCC_EMPTY
 from datatools.grid import GridSpec
 from model.gaussians import GaussianSet
 from model.occupancy import EMPTY_CHANNEL, occupancy_classes, occupancy_log_probs
@@ -128,7 +129,7 @@ def test_empty_rule():
     lp = occupancy_log_probs(field)
     p = lp.exp()
     torch.testing.assert_close(p.sum(-1), torch.ones(4))
-    assert p[0, EMPTY_CHANNEL] > 0.999 and occupancy_classes(lp)[0] == 17
+    assert p[0, EMPTY_CHANNEL] > 0.999 and occupancy_classes(lp)[0] == OCC_EMPTY
     assert occupancy_classes(lp)[1] == 4 and p[1, EMPTY_CHANNEL] < 0.01
     torch.testing.assert_close(p[2, 3], p[2, 7])
     assert torch.isfinite(lp).all()

@@ -9,16 +9,17 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.data import app
+from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from labels.score_store import score_store
 
 
 def _write(tmp_path, shape=(4, 4, 2)):
-    truth = np.full(shape, 17, np.uint8)
+    truth = np.full(shape, OCC_EMPTY, np.uint8)
     truth[0, :, 0] = 11  # 4 road voxels
     truth[1, 0, 1] = 4   # one car voxel
     pred = truth.copy()
-    pred[0, 3, 0] = 17   # one road voxel missed
+    pred[0, 3, 0] = OCC_EMPTY   # one road voxel missed
     pred[2, 2, 1] = 4    # one false car voxel
     for scene, tok in (("s0", "a" * 32), ("s0", "b" * 32)):
         (tmp_path / "labels" / scene / tok).mkdir(parents=True)

@@ -18,6 +18,7 @@ import torch
 import train_data
 from torch.nn.modules.module import register_module_forward_pre_hook
 
+from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
 from model.checkpoint import load_checkpoint
 from model.class_weights import occupancy_label_counts
 from model.config import build_config
@@ -246,8 +247,8 @@ def test_occupancy_class_weights_come_from_the_training_label_counts(shard_dir, 
             sem = sample.occupancy.semantics
             mask = sample.occupancy.mask_camera
             ids = sem[mask.astype(bool)] if mask is not None else sem.reshape(-1)
-            counts += np.bincount(ids[(ids >= 1) & (ids <= 17)], minlength=18)[:18]
-    assert counts[4] > 0 and counts[11] > 0 and counts[17] > counts[4]     # cars, road, mostly empty
+            counts += np.bincount(ids[(ids >= 1) & (ids <= OCC_EMPTY)], minlength=OCC_NUM_CLASSES)[:OCC_NUM_CLASSES]
+    assert counts[4] > 0 and counts[11] > 0 and counts[OCC_EMPTY] > counts[4]     # cars, road, mostly empty
     assert occupancy_label_counts(train_data.shard_paths(shard_dir)) == tuple(int(c) for c in counts[1:])
     expected = class_weights_from_counts([int(c) for c in counts[1:]])
     recorded = json.loads((run.out / "config.json").read_text())["model"]["loss"]["occ_class_weights"]

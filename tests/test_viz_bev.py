@@ -7,6 +7,7 @@ import pytest
 
 from datatools.classes import OCC_COLORS, OCC_EMPTY
 from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.supervision import OCC_UNKNOWN
 from datatools.viz.bev import occupancy_plot, render_bev, top_view
 from datatools.viz.bev_view import BevView
 from datatools.viz.legend import TITLE_HEIGHT
@@ -57,7 +58,7 @@ def test_top_view_takes_the_highest_occupied_voxel_and_unknown_is_grey():
     values, z = top_view(sem)
     assert values[10, 10] == 4 and z[10, 10] == 7
     assert values[20, 20] == 255 and values[0, 0] == OCC_EMPTY and z[0, 0] == -1
-    np.testing.assert_array_equal(occupancy_rgb(np.array([255, 17, 4])), [UNKNOWN_COLOR, EMPTY_COLOR, OCC_COLORS[4]])
+    np.testing.assert_array_equal(occupancy_rgb(np.array([OCC_UNKNOWN, OCC_EMPTY, 4])), [UNKNOWN_COLOR, EMPTY_COLOR, OCC_COLORS[4]])
 
 
 def test_other_grid_and_resolution():

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from datatools.boxes import points_in_boxes
+from datatools.classes import OCC_EMPTY
 from datatools.geometry import matrix_to_yaw
 from datatools.grid import GridSpec
 from datatools.supervision import SUPERVISION_FLAGS
@@ -54,7 +55,7 @@ TRAJ_ONLY = ("planning",)
 
 def _occupancy(boxes: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Ground layer (driveable surface) plus each box's voxels, ego frame, ``GRID.shape`` uint8."""
-    sem = np.full(GRID.shape, 17, np.uint8)
+    sem = np.full(GRID.shape, OCC_EMPTY, np.uint8)
     ground = GRID.points_to_index(np.array([[0.0, 0.0, -0.25]]))[0, 2]
     sem[:, :, ground] = 11
     centers = GRID.voxel_centers()
@@ -125,7 +126,7 @@ def build_shards(root: Path, scenes: int = 5, samples: int = 4, maxcount: int = 
                        mask_lidar=np.ones(GRID.shape, np.uint8), mask_camera=np.ones(GRID.shape, np.uint8),
                        flow=np.zeros((*GRID.shape, 3), np.float16))
             if "future_occupancy" in wanted:
-                fut_sem = np.full((6, *GRID.shape), 17, np.uint8)
+                fut_sem = np.full((6, *GRID.shape), OCC_EMPTY, np.uint8)
                 valid = np.zeros(6, np.uint8)
                 poses = np.tile(np.eye(4), (6, 1, 1))
                 for k in range(6):
