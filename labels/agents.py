@@ -18,11 +18,10 @@ from typing import Sequence
 import numpy as np
 
 from datatools.geometry import transform_points
+from datatools.horizons import FUTURE_STEPS
 from datatools.records import Annotations
 
-__all__ = ["AgentLabels", "agent_labels", "AGENT_FUTURE_STEPS"]
-
-AGENT_FUTURE_STEPS = 6
+__all__ = ["AgentLabels", "agent_labels"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +48,7 @@ class AgentLabels:
 
 
 def agent_labels(annotations: Sequence[Annotations], index: int, ego_from_global: np.ndarray,
-                 steps: int = AGENT_FUTURE_STEPS) -> AgentLabels:
+                 steps: int = FUTURE_STEPS) -> AgentLabels:
     """Agent labels of keyframe ``index``.
 
     Args:

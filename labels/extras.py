@@ -38,12 +38,13 @@ from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from datatools.geometry import transform_points
 from datatools.grid import GridSpec
+from datatools.horizons import FUTURE_STEPS
 from datatools.nuscenes_source import NuScenesSource
 from datatools.records import Keyframe
 from datatools.supervision import SUPERVISION_FLAGS
-from labels.agents import AGENT_FUTURE_STEPS, agent_labels
+from labels.agents import agent_labels
 from labels.flow import FlowConfig, box_motion, occupancy_flow
-from labels.future import FUTURE_STEPS, future_labels
+from labels.future import future_labels
 from labels.heights import SceneHeights
 from labels.problems import Problem
 from labels.trajectory import ego_trajectory
@@ -91,7 +92,7 @@ class ExtrasConfig:
         d["ego_half_extent"] = list(self.ego_half_extent)
         d["visibility"]["camera_bands"] = list(self.visibility.camera_bands)
         d["future_steps"] = FUTURE_STEPS
-        d["agent_future_steps"] = AGENT_FUTURE_STEPS
+        d["agent_future_steps"] = FUTURE_STEPS
         return d
 
 

@@ -24,12 +24,10 @@ import numpy as np
 from datatools.classes import OCC_EMPTY, OCC_NOISE
 from datatools.geometry import invert_transform
 from datatools.grid import GridSpec
+from datatools.horizons import FUTURE_STEPS
 from datatools.records import Keyframe
 
-__all__ = ["FutureLabels", "resample_semantics", "future_labels", "FUTURE_STEPS"]
-
-FUTURE_STEPS = 6
-"""T+1 ... T+6: 3 s at 2 Hz."""
+__all__ = ["FutureLabels", "resample_semantics", "future_labels"]
 
 
 @dataclass(frozen=True)

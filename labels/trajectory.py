@@ -34,14 +34,14 @@ import numpy as np
 
 from datatools.errors import DataError
 from datatools.geometry import matrix_to_yaw
+from datatools.horizons import FUTURE_STEPS
 from datatools.records import Keyframe
 
 __all__ = ["EgoTrajectory", "ego_waypoints", "driving_command", "ego_motion_from_poses", "ego_motion_from_can_bus",
-           "ego_trajectory", "COMMAND_RIGHT", "COMMAND_LEFT", "COMMAND_STRAIGHT", "FUTURE_WAYPOINTS",
+           "ego_trajectory", "COMMAND_RIGHT", "COMMAND_LEFT", "COMMAND_STRAIGHT",
            "HISTORY_WAYPOINTS", "EgoMotion"]
 
 COMMAND_RIGHT, COMMAND_LEFT, COMMAND_STRAIGHT = 0, 1, 2
-FUTURE_WAYPOINTS = 6
 HISTORY_WAYPOINTS = 4
 _COMMAND_THRESHOLD = 2.0  # metres of lateral displacement at 3 s
 _POSE_WINDOWS = (0.3, 1.25)  # seconds either side of the keyframe for the quadratic fit
@@ -206,7 +206,7 @@ def ego_trajectory(keyframes: Sequence[Keyframe], index: int, scan_times_us: np.
         can_bus_dir: the CAN bus expansion folder, or None.
     """
     kf = keyframes[index]
-    future, fvalid = ego_waypoints(keyframes, index, range(1, FUTURE_WAYPOINTS + 1))
+    future, fvalid = ego_waypoints(keyframes, index, range(1, FUTURE_STEPS + 1))
     history, hvalid = ego_waypoints(keyframes, index, range(-HISTORY_WAYPOINTS, 0))
     motion = ego_motion_from_can_bus(can_bus_dir, kf.scene_name, kf.lidar.timestamp) if can_bus_dir else None
     if motion is None:

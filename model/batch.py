@@ -46,6 +46,7 @@ import torch
 from torch import Tensor
 
 from datatools.errors import DataError
+from datatools.horizons import FUTURE_STEPS
 from datatools.supervision import SUPERVISION_FLAGS
 
 __all__ = ["Batch", "Supervision", "TENSOR_FIELDS"]
@@ -164,7 +165,7 @@ class Batch:
     def with_supervision(self, supervision: Supervision) -> Batch:
         return dataclasses.replace(self, supervision=supervision)
 
-    def validate(self, num_future: int = 6, map_points: int = 20) -> None:
+    def validate(self, num_future: int = FUTURE_STEPS, map_points: int = 20) -> None:
         """Check every shape and dtype against the contract.
 
         Raises:
@@ -188,10 +189,11 @@ class Batch:
             "future_ego_from_ego": ((b, num_future, 4, 4), torch.float32),
             "gt_boxes": ((b, nmax, 7), torch.float32), "gt_velocity": ((b, nmax, 2), torch.float32),
             "gt_labels": ((b, nmax), torch.int64), "gt_box_mask": ((b, nmax), torch.bool),
-            "gt_future": ((b, nmax, 6, 2), torch.float32), "gt_future_mask": ((b, nmax, 6), torch.bool),
+            "gt_future": ((b, nmax, FUTURE_STEPS, 2), torch.float32),
+            "gt_future_mask": ((b, nmax, FUTURE_STEPS), torch.bool),
             "map_polylines": ((b, mmax, map_points, 2), torch.float32), "map_labels": ((b, mmax), torch.int64),
-            "map_mask": ((b, mmax), torch.bool), "ego_future": ((b, 6, 3), torch.float32),
-            "ego_future_mask": ((b, 6), torch.bool), "ego_history": ((b, 4, 3), torch.float32),
+            "map_mask": ((b, mmax), torch.bool), "ego_future": ((b, FUTURE_STEPS, 3), torch.float32),
+            "ego_future_mask": ((b, FUTURE_STEPS), torch.bool), "ego_history": ((b, 4, 3), torch.float32),
             "ego_history_mask": ((b, 4), torch.bool), "ego_velocity": ((b, 2), torch.float32),
             "command": ((b,), torch.int64),
         }

@@ -28,6 +28,7 @@ import torch
 
 from datatools.errors import DataError
 from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.horizons import FUTURE_STEPS
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from model.augment import (
@@ -43,11 +44,10 @@ from shards.reader import REDUCE_FLAGS
 from shards.sample import ShardSample
 
 __all__ = ["PackedBatch", "pack_samples", "concat_packed", "choose_reduce", "IMAGENET_MEAN", "IMAGENET_STD",
-           "NUM_FUTURE", "FLOW_DT"]
+           "FLOW_DT"]
 
 IMAGENET_MEAN = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)
 IMAGENET_STD = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
-NUM_FUTURE = 6
 FLOW_DT = 0.5
 """The label store's flow is metres per keyframe interval (0.5 s); the batch's is m/s."""
 _HISTORY = 4
@@ -207,14 +207,14 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
         "is_first": np.ones(b, bool),
         "occ_semantics": _alloc((b, *shape), np.uint8), "mask_camera": _alloc((b, *shape), bool),
         "flow": _alloc((b, *shape, 3), np.float16),
-        "future_semantics": _alloc((b, NUM_FUTURE, *shape), np.uint8),
-        "future_valid": np.zeros((b, NUM_FUTURE), bool),
-        "future_ego_from_ego": np.tile(np.eye(4, dtype=np.float32), (b, NUM_FUTURE, 1, 1)),
+        "future_semantics": _alloc((b, FUTURE_STEPS, *shape), np.uint8),
+        "future_valid": np.zeros((b, FUTURE_STEPS), bool),
+        "future_ego_from_ego": np.tile(np.eye(4, dtype=np.float32), (b, FUTURE_STEPS, 1, 1)),
         "gt_boxes": np.zeros((b, nmax, 7), np.float32), "gt_velocity": np.zeros((b, nmax, 2), np.float32),
-        "gt_labels": np.full((b, nmax), -1, np.int64), "gt_future": np.zeros((b, nmax, 6, 2), np.float32),
-        "gt_future_mask": np.zeros((b, nmax, 6), bool),
+        "gt_labels": np.full((b, nmax), -1, np.int64), "gt_future": np.zeros((b, nmax, FUTURE_STEPS, 2), np.float32),
+        "gt_future_mask": np.zeros((b, nmax, FUTURE_STEPS), bool),
         "map_polylines": np.zeros((b, mmax, _MAP_POINTS, 2), np.float32), "map_labels": np.full((b, mmax), -1, np.int64),
-        "ego_future": np.zeros((b, 6, 3), np.float32), "ego_future_mask": np.zeros((b, 6), bool),
+        "ego_future": np.zeros((b, FUTURE_STEPS, 3), np.float32), "ego_future_mask": np.zeros((b, FUTURE_STEPS), bool),
         "ego_history": np.zeros((b, _HISTORY, 3), np.float32), "ego_history_mask": np.zeros((b, _HISTORY), bool),
         "ego_velocity": np.zeros((b, 2), np.float32), "command": np.full(b, 2, np.int64),
     }
@@ -248,7 +248,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
             a["gt_boxes"][i, :n] = ag.boxes
             a["gt_velocity"][i, :n] = np.nan_to_num(ag.velocity)  # unknown velocity -> 0 (the batch has no mask)
             a["gt_labels"][i, :n] = ag.det_label
-            t = min(ag.future.shape[1], 6)
+            t = min(ag.future.shape[1], FUTURE_STEPS)
             a["gt_future"][i, :n, :t] = ag.future[:, :t]
             a["gt_future_mask"][i, :n, :t] = ag.future_valid[:, :t].astype(bool)
         mp = s.map

@@ -27,6 +27,7 @@ from typing import Optional
 import numpy as np
 
 from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
+from datatools.horizons import FUTURE_STEPS
 
 __all__ = ["OccupancyPrior", "CommandMeanPlanner", "TrainingPriors", "fit_occupancy_prior", "fit_command_mean",
            "fit_training_priors", "constant_velocity_plan", "NUM_COMMANDS"]
@@ -110,7 +111,7 @@ def fit_occupancy_prior(grids: Iterable[np.ndarray]) -> Optional[OccupancyPrior]
     return acc.prior()
 
 
-def fit_command_mean(futures: Iterable[tuple[np.ndarray, np.ndarray, int]], steps: int = 6
+def fit_command_mean(futures: Iterable[tuple[np.ndarray, np.ndarray, int]], steps: int = FUTURE_STEPS
                      ) -> Optional[CommandMeanPlanner]:
     """The per-command mean of ``(ego_future (T, 2+), valid (T,), command)`` triples; None for none."""
     total = np.zeros((NUM_COMMANDS, steps, 2))
@@ -144,7 +145,7 @@ def fit_training_priors(samples: Iterable) -> TrainingPriors:
 
 
 def constant_velocity_plan(lidar_xy: np.ndarray, history: np.ndarray, history_valid: np.ndarray,
-                           velocity: np.ndarray, steps: int = 6, dt: float = 0.5) -> np.ndarray:
+                           velocity: np.ndarray, steps: int = FUTURE_STEPS, dt: float = 0.5) -> np.ndarray:
     """Constant-velocity waypoints from the ego's own past (a baseline that uses ego state).
 
     Args:

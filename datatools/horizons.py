@@ -1,0 +1,9 @@
+"""The future horizon, one number for the labels, the shards and the model."""
+
+from __future__ import annotations
+
+__all__ = ["FUTURE_STEPS"]
+
+FUTURE_STEPS = 6
+"""Future keyframes T+1 ... T+6 (3 s at 2 Hz): future occupancy, agent trajectories and ego
+waypoints all reach this far."""
