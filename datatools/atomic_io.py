@@ -4,27 +4,25 @@ Every file is written to a hidden temporary name in its target folder and rename
 (``os.replace`` is atomic on POSIX), so a killed run leaves either the old file, the new one, or a
 stray temporary that :func:`remove_stale_temporaries` cleans up. ``np.savez_compressed`` stamps
 each member with the current time; :func:`npz_bytes` writes the same zip layout (one ``<name>.npy``
-member per array, deflated) with a fixed timestamp, so equal arrays give equal bytes and
-``np.load(..., allow_pickle=False)`` reads them.
+member per array, deflated) with a fixed timestamp, by :mod:`datatools.npz` (the shards' writer), so
+equal arrays give equal bytes and ``np.load(..., allow_pickle=False)`` reads them.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from datatools.npz import arrays_to_npz, encode_array
 
 __all__ = ["write_bytes_atomic", "npz_bytes", "npy_bytes", "write_npz_atomic", "write_npy_atomic",
            "write_json_atomic", "json_bytes", "remove_stale_temporaries", "TMP_MARKER"]
 
 TMP_MARKER = ".tmp-"
 """Temporary files are named ``.<final name>.tmp-<pid>`` beside their target."""
-
-_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # the earliest date a zip entry can hold
 
 
 def write_bytes_atomic(path: Path | str, data: bytes) -> None:
@@ -41,25 +39,12 @@ def write_bytes_atomic(path: Path | str, data: bytes) -> None:
 
 def npy_bytes(array: np.ndarray) -> bytes:
     """The ``.npy`` encoding of ``array`` (no pickle: object arrays are refused)."""
-    buf = io.BytesIO()
-    # np.ascontiguousarray would turn a 0-d array (e.g. a scalar label) into shape (1,)
-    array = np.asarray(array)
-    if not array.flags.c_contiguous:
-        array = np.ascontiguousarray(array)
-    np.lib.format.write_array(buf, array, allow_pickle=False)
-    return buf.getvalue()
+    return encode_array("array", array).data
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     """A deterministic compressed ``.npz`` of ``arrays`` (members in the given order)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, array in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_EPOCH)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, npy_bytes(np.asarray(array)))
-    return buf.getvalue()
+    return arrays_to_npz(list(arrays.items()), compress=True)
 
 
 def json_bytes(obj: object) -> bytes:

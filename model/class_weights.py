@@ -20,9 +20,9 @@ from dataclasses import replace
 import numpy as np
 
 from datatools.errors import DataError
+from datatools.npz import npz_arrays
 from model.config import GaussianADConfig
 from model.occupancy_loss import class_weights_from_counts
-from shards.npz import npz_arrays
 
 __all__ = ["occupancy_label_counts", "wants_label_class_weights", "with_class_weights_from_counts"]
 

@@ -26,10 +26,10 @@ import numpy as np
 
 from datatools.errors import DataError
 from datatools.grid import GridSpec
+from datatools.npz import npz_arrays
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from shards.manifest import ShardManifest
-from shards.npz import npz_arrays
 from shards.sample import GROUP_TYPES, SampleMeta, ShardSample, SupervisionFlags
 from shards.schema import (
     CAMERA_MEMBERS,

@@ -2,7 +2,7 @@
 
 Every byte of a shard is a function of the plan: members in schema order, each tar header with
 fixed mode, owner and mtime (the keyframe's timestamp in seconds), camera JPEGs and label arrays
-copied unchanged (labels are re-packed without recompression, see :mod:`shards.npz`), JSON with
+copied unchanged (labels are re-packed without recompression, see :mod:`datatools.npz`), JSON with
 sorted keys. The shard is written to ``S/.<name>.tmp`` while its SHA-256 is computed on the fly,
 flushed, and renamed to ``S/<name>``: a reader never sees half a shard.
 """
@@ -23,11 +23,11 @@ import numpy as np
 
 from datatools.errors import DataError
 from datatools.grid import GridSpec
+from datatools.npz import arrays_to_npz, npz_bytes, read_npz_entries
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from shards.jpeg import jpeg_size
 from shards.manifest import Problem, SampleEntry, ShardEntry
-from shards.npz import arrays_to_npz, npz_bytes, read_npz_entries
 from shards.plan import SampleInput, ShardPlan
 from shards.schema import (
     FLAG_REQUIREMENTS,

@@ -11,10 +11,10 @@ import pytest
 
 from datatools.errors import DataError
 from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.npz import arrays_to_npz, npz_bytes, read_npz_entries
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from shards.jpeg import jpeg_size
-from shards.npz import arrays_to_npz, npz_bytes, read_npz_entries
 from shards.reader import check_shards_complete
 from shards.sample import GROUP_TYPES, SampleMeta, SupervisionFlags
 from shards.schema import (

@@ -1,4 +1,5 @@
 """Deterministic ``.npz`` bytes: written from arrays, or re-packed from an existing ``.npz`` file.
+The one ``.npz`` writer: the label store (:mod:`datatools.atomic_io`) and the shards both use it.
 
 ``np.savez`` stamps every zip entry with the current time, so the same arrays give different bytes
 a second apart. Here every entry carries a fixed date (1980-01-01), entries are in the caller's
