@@ -26,14 +26,14 @@ from typing import Optional
 
 import numpy as np
 
-from datatools.classes import OCC_EMPTY
+from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
+from datatools.horizons import FUTURE_STEPS
 
 __all__ = ["OccupancyPrior", "CommandMeanPlanner", "TrainingPriors", "fit_occupancy_prior", "fit_command_mean",
            "fit_training_priors", "constant_velocity_plan", "NUM_COMMANDS"]
 
 NUM_COMMANDS = 3
 """Driving commands: 0 right, 1 left, 2 straight."""
-_NUM_LABELS = OCC_EMPTY + 1  # ids 0..17
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ class _VoxelClassCounts:
             self.counts = np.zeros((OCC_EMPTY, *sem.shape), np.int32)
         elif self.counts.shape[1:] != sem.shape:
             raise ValueError(f"occupancy grids of different shapes: {self.counts.shape[1:]} and {sem.shape}")
-        for c in range(1, _NUM_LABELS):
+        for c in range(1, OCC_NUM_CLASSES):
             self.counts[c - 1] += sem == c
         self.num += 1
 
@@ -111,7 +111,7 @@ def fit_occupancy_prior(grids: Iterable[np.ndarray]) -> Optional[OccupancyPrior]
     return acc.prior()
 
 
-def fit_command_mean(futures: Iterable[tuple[np.ndarray, np.ndarray, int]], steps: int = 6
+def fit_command_mean(futures: Iterable[tuple[np.ndarray, np.ndarray, int]], steps: int = FUTURE_STEPS
                      ) -> Optional[CommandMeanPlanner]:
     """The per-command mean of ``(ego_future (T, 2+), valid (T,), command)`` triples; None for none."""
     total = np.zeros((NUM_COMMANDS, steps, 2))
@@ -145,7 +145,7 @@ def fit_training_priors(samples: Iterable) -> TrainingPriors:
 
 
 def constant_velocity_plan(lidar_xy: np.ndarray, history: np.ndarray, history_valid: np.ndarray,
-                           velocity: np.ndarray, steps: int = 6, dt: float = 0.5) -> np.ndarray:
+                           velocity: np.ndarray, steps: int = FUTURE_STEPS, dt: float = 0.5) -> np.ndarray:
     """Constant-velocity waypoints from the ego's own past (a baseline that uses ego state).
 
     Args:
