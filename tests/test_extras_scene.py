@@ -12,7 +12,7 @@ from shapely.geometry import LineString, Point, Polygon
 
 from datatools.boxes import points_in_boxes
 from datatools.classes import MAP_CLASSES, OCC_DYNAMIC
-from datatools.geometry import yaw_to_matrix
+from datatools.geometry import transform_points, yaw_to_matrix
 from datatools.grid import DEFAULT_GRID
 from datatools.nuscenes_source import NuScenesSource
 from labels.extras import EXTRA_FLAGS, SceneExtras
@@ -87,7 +87,58 @@ def test_real_sequence_flags_and_reasons(realdata_dir, tmp_path):
     gap = se.keyframe(5)
     assert not gap.flags["flow"] and gap.reasons["flow"] == "no occupancy for this keyframe"
     assert gap.flags["mask_lidar"] and gap.flags["planning"]
-    assert all(v >= 0 for v in first.timing.to_dict().values())
+    _check_real_groups(src, kfs, sems, first)
+
+
+def _check_real_groups(src, kfs, sems, ex) -> None:
+    """The first keyframe's groups against what the dataset itself says (poses, boxes, the scan)."""
+    e0 = kfs[0].ego_from_global
+    # future: one warp per later keyframe with its relative ego pose; the keyframe without occupancy
+    # is an identity pose, no token and an all-ignore grid
+    fut = ex.files["future"]
+    assert fut["future_semantics"].shape == (6, *DEFAULT_GRID.shape)
+    assert fut["future_tokens"].tolist() == [k.token for k in kfs[1:5]] + ["", kfs[6].token]
+    for k in (0, 1, 2, 3, 5):
+        np.testing.assert_allclose(fut["future_ego_from_ego"][k], e0 @ kfs[k + 1].global_from_ego, atol=1e-5)
+        warped = fut["future_semantics"][k]
+        assert 0.5 * (sems[k + 1] == 255).sum() < (warped == 255).sum() < 1.5 * (sems[k + 1] == 255).sum()
+        # the warp is the later keyframe's grid moved into this frame: its voxels lie on that
+        # keyframe's returns mapped here (within a voxel)
+        pts = src.load_points(kfs[k + 1].lidar, "ego")[:, :3]
+        here = transform_points(e0 @ kfs[k + 1].global_from_ego, pts[np.abs(pts).max(axis=1) > 3.0])
+        hit = np.zeros(DEFAULT_GRID.shape, bool)
+        idx = DEFAULT_GRID.voxelize(here)
+        hit[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        assert binary_dilation(hit, np.ones((3, 3, 3), bool))[warped == 255].mean() > 0.9
+    np.testing.assert_array_equal(fut["future_ego_from_ego"][4], np.eye(4))
+    assert not fut["future_semantics"][4].any()
+    # trajectory: the next 6 keyframes' LiDAR origins in this ego frame, all valid (11 keyframes)
+    traj = ex.files["trajectory"]
+    assert traj["ego_future"].shape == (6, 3) and traj["ego_future_valid"].tolist() == [1] * 6
+    assert traj["ego_history_valid"].sum() == 0                # the first keyframe has no past
+    for k in range(1, 7):
+        origin = (e0 @ kfs[k].global_from_ego @ kfs[k].ego_from_lidar)[:3, 3]
+        np.testing.assert_allclose(traj["ego_future"][k - 1, :2], origin[:2], atol=1e-3)
+    # agents: one row per annotated box, centred where the annotation is, and a future point for each
+    # later keyframe that annotates the same instance
+    now = src.annotations(kfs[0].lidar, e0)
+    ag = ex.files["agents"]
+    assert len(now) > 10 and ag["boxes"].shape == (len(now), 7)
+    assert ag["instance"].tolist() == [str(t) for t in now.boxes.instance]
+    np.testing.assert_allclose(ag["boxes"][:, :3], now.boxes.center, atol=1e-3)
+    mine = set(ag["instance"].tolist())
+    later = [{str(t) for t in src.annotations(kfs[k].lidar, e0).boxes.instance} for k in range(1, 7)]
+    assert ag["future_valid"].sum(axis=0).tolist() == [len(mine & s) for s in later]
+    # flow: zero on the voxels outside every annotated box (nothing else moves), non-zero in some boxes
+    flow = ex.label_arrays["flow"].astype(np.float32)
+    occ = np.argwhere(sems[0] != 17)
+    owner = points_in_boxes(DEFAULT_GRID.index_to_center(occ), now.boxes.center, now.boxes.size + 1.0, now.boxes.yaw)
+    outside = tuple(occ[owner < 0].T)
+    assert len(occ[owner < 0]) > 1000 and not flow[outside].any()
+    assert (np.abs(np.nan_to_num(flow)).max(axis=-1) > 0.05).sum() > 50
+    # mask_lidar: the voxels holding the scan's own returns are observed, and not everything is
+    lid = ex.label_arrays["mask_lidar"]
+    assert lid[sems[0] == 255].mean() > 0.95 and 0.02 < lid.mean() < 0.9
 
 
 def test_real_keyframe_has_camera_mask_but_no_motion(realdata_dir):
