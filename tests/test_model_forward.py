@@ -68,8 +68,18 @@ def test_output_shapes(tiny_step):
 
 def test_flow_moves_only_dynamic_gaussians(tiny_step):
     _, _, _, out, _ = tiny_step
-    moved = (out.future_current[2].means - out.gaussians.means).norm(dim=-1) > 0
-    assert not (moved & ~out.flow.dynamic).any()
+    dyn = out.flow.dynamic
+    assert dyn.any() and (~dyn).any()                        # the random anchor classes give both kinds
+    now = out.gaussians.means.detach()
+    for k, fut in enumerate(out.future_current):
+        moved = fut.means.detach() - now
+        # dynamic Gaussians move by the head's cumulative displacement (small but non-zero at init:
+        # the output layer starts at std 1e-3), the others not at all
+        torch.testing.assert_close(moved[dyn], out.flow.displacements[:, :, k].detach()[dyn])
+        assert (moved[dyn].norm(dim=-1) > 0).all(), k
+        assert not moved[~dyn].any(), k
+    steps = out.flow.displacements.detach().diff(dim=2)[dyn]        # the per-step increments
+    assert (steps.norm(dim=-1) > 0).float().mean() > 0.99
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +105,48 @@ def test_eval_outputs_and_pruning(small):
     assert full.num == 1024
     conf = semantic_confidence(out.gaussians)
     assert torch.isfinite(conf).all()
+
+
+def test_a_perturbed_flow_head_moves_dynamic_gaussians_by_its_bounded_steps(small):
+    import copy
+
+    cfg, model, batch = small
+    moved_model = copy.deepcopy(model)
+    head = moved_model.flow
+    with torch.no_grad():
+        head.out.weight.zero_()
+        head.out.bias.copy_(torch.tensor([float(torch.atanh(torch.tensor(0.5))), 0.0, 0.0]))
+        base = model(batch)
+        out = moved_model(batch)
+    step = 0.5 * cfg.model.heads.flow_max_step                     # max_step * tanh(atanh(0.5)) per step
+    dyn = out.flow.dynamic
+    assert dyn.any() and (~dyn).any()
+    for k, fut in enumerate(out.future_current):
+        moved = fut.means - out.gaussians.means
+        want = torch.tensor([step * (k + 1), 0.0, 0.0]).expand_as(moved[dyn])
+        torch.testing.assert_close(moved[dyn], want)
+        assert not moved[~dyn].any()
+    torch.testing.assert_close(out.occ_log_probs, base.occ_log_probs)       # the present is not moved
+
+
+def test_occupancy_depends_on_the_images(small):
+    import copy
+
+    cfg, model, batch = small
+    # A fresh model's refinement layers start at zero, so its Gaussians are the anchors whatever the
+    # cameras see; with them perturbed (as training does) the occupancy must follow the images.
+    seeing = copy.deepcopy(model)
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for block in seeing.blocks:
+            last = block.refine.mlp[-1]
+            last.weight.copy_(0.05 * torch.randn(last.weight.shape, generator=gen))
+    other = dataclasses.replace(batch, images=torch.flip(batch.images, dims=[-1]))
+    with torch.no_grad():
+        first, again, changed = seeing(batch), seeing(batch), seeing(other)
+    torch.testing.assert_close(again.occ_log_probs, first.occ_log_probs)       # deterministic in eval
+    assert float((changed.occ_log_probs - first.occ_log_probs).abs().max()) > 1e-2
+    assert not torch.equal(changed.gaussians.means, first.gaussians.means)
 
 
 def test_temporal_state_and_scene_reset(small):
