@@ -22,6 +22,14 @@ from labels.config import OccConfig
 from labels.heights import HeightConfig
 
 SURROUNDOCC_RANGE = (31_000, 40_000)  # SurroundOcc's own generator on this sequence, per keyframe
+# What the export measures on this sequence with the current code (voxel rows per keyframe, workers=1):
+# the default mode's 11 keyframes, and the faithful mode's first keyframe. Each count must stay within
+# 15 % of its measured value: room for small changes of the aggregation and meshing, while losing or
+# duplicating a sixth of the surfaces fails (the former bound, 0.7 x 31 000 .. 2 x 40 000, let the
+# count double).
+DEFAULT_EXPORT_MEASURED = (31_797, 34_172, 36_270, 37_401, 37_897, 37_710, 37_803, 37_069, 36_962, 35_785, 34_862)
+FAITHFUL_EXPORT_MEASURED = 32_846
+EXPORT_MARGIN = 0.15
 
 
 def _sequence(realdata_dir: Path) -> Path:
@@ -51,7 +59,7 @@ def test_real_sequence_default_mode_with_surroundocc_export(realdata_dir, sequen
     assert manifest["config"]["mode"] == "default" and manifest["grid"]["shape"] == [200, 200, 16]
     assert [s["token"] for s in manifest["samples"]] == [k.token for k in kfs]
     grid = OccConfig().grid
-    for kf, sample in zip(kfs, manifest["samples"]):
+    for kf, sample, measured in zip(kfs, manifest["samples"], DEFAULT_EXPORT_MEASURED):
         assert set(sample["flags"]) == set(SUPERVISION_FLAGS)
         assert sample["flags"]["occupancy"] and sample["flags"]["occupancy_semantics"]
         with np.load(out / sample["path"], allow_pickle=False) as z:
@@ -64,7 +72,7 @@ def test_real_sequence_default_mode_with_surroundocc_export(realdata_dir, sequen
         rows = np.load(out / rel, allow_pickle=False)
         assert rows.dtype == np.int64 and rows.shape[1] == 4
         assert (rows[:, :3] >= 0).all() and (rows[:, :3] < [200, 200, 16]).all() and rows[:, 3].max() <= 16
-        assert 0.7 * SURROUNDOCC_RANGE[0] <= len(rows) <= 2.0 * SURROUNDOCC_RANGE[1]
+        assert abs(len(rows) - measured) <= EXPORT_MARGIN * measured, (len(rows), measured)
         # the two grids describe the same surfaces: export voxels land on occupied native voxels
         idx = grid.points_to_index(_export_in_ego(src, rows, kf))
         ok = grid.valid_index(idx)
@@ -91,7 +99,8 @@ def test_real_sequence_faithful_mode_matches_surroundoccs_counts(realdata_dir, s
     sample = summary.scenes[0].samples[0]
     rows = np.load(out / sample.exports["surroundocc"])
     # the per-keyframe loop is SurroundOcc's: its voxel count falls in the range its generator gives
-    assert 0.9 * SURROUNDOCC_RANGE[0] <= len(rows) <= 1.1 * SURROUNDOCC_RANGE[1], len(rows)
+    assert SURROUNDOCC_RANGE[0] <= len(rows) <= SURROUNDOCC_RANGE[1], len(rows)
+    assert abs(len(rows) - FAITHFUL_EXPORT_MEASURED) <= EXPORT_MARGIN * FAITHFUL_EXPORT_MEASURED, len(rows)
     # with the same poses (faithful keeps them as given; the default mode's heights would move the
     # other scans' road off the faithful mode's many layers) the default mode finds the surfaces
     # the faithful one finds, give or take one voxel
