@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,10 @@ from cli.eval import app as eval_app
 from cli.train import app as train_app
 from datatools.supervision import SUPERVISION_FLAGS
 from model.evaluate import upsample_labels
+from model.metrics.baselines import fit_training_priors
+from model.metrics.occupancy import occupancy_metrics
 from model.train_config import preset_train_config
+from shards.reader import open_shards
 
 runner = CliRunner()
 EVAL_SAMPLES = 8
@@ -109,7 +113,14 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
     assert 0 <= doc["occupancy"]["all"]["iou"] <= 1 and doc["occupancy"]["camera_mask"] is not None
     assert set(doc["forecasting"]["miou"]) == {"1s", "2s", "3s", "mean"}
     assert doc["detection"]["gt_source"] == ("dataroot" if with_dataroot else "arrays")
-    assert 0 <= doc["detection"]["NDS"] <= 1
+    det = doc["detection"]
+    assert 0 <= det["NDS"] <= 1
+    # NDS is the devkit's formula of the reported components: (5 mAP + sum of max(0, 1 - TP error)) / 10
+    # (an undefined, NaN -> null, error scores 0)
+    errs = det["tp_errors"]
+    assert set(errs) == {"trans_err", "scale_err", "orient_err", "vel_err", "attr_err"}
+    tp = sum(0.0 if e is None else max(0.0, 1.0 - e) for e in errs.values())
+    assert det["NDS"] == pytest.approx((5 * det["mAP"] + tp) / 10, abs=1e-6)
     assert set(doc["map"]["ap"]["divider"]) == {"0.5", "1.0", "1.5"}
     for line in ("L2 (m) prefix_mean", "collision (%) at_time", "occupancy (mask_camera)", "4D forecasting", "mAP"):
         assert line in res.output
@@ -121,6 +132,19 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
                     for f in (dict(zip(SUPERVISION_FLAGS, x["supervision"])) for x in sh["samples"]))
         assert base["num_train_samples"]["occupancy"] == n_occ
         assert 0 < base["occupancy"]["prior"]["all"]["iou"] <= 1
+        # the prior's scores, recomputed here from the shards: fit on every sample of the "all" split,
+        # scored on the evaluated samples that have occupancy
+        urls = [str(shard_dir / sh["name"]) for sp in manifest["splits"].values() for sh in sp["shards"]]
+        prior = fit_training_priors(open_shards(urls)).occupancy
+        gts = [smp.occupancy.semantics for smp in islice(open_shards(urls), EVAL_SAMPLES)
+               if smp.supervision.occupancy]
+        assert len(gts) == doc["counts"]["occupancy"] > 0
+        want = occupancy_metrics(np.stack([prior.labels] * len(gts)), np.stack(gts))
+        got = base["occupancy"]["prior"]["all"]
+        assert got["iou"] == pytest.approx(want.iou, abs=1e-6) and got["miou"] == pytest.approx(want.miou, abs=1e-6)
+        assert got["num_voxels"] == want.num_voxels
+        # and the model row is scored on the same voxels
+        assert doc["occupancy"]["all"]["num_voxels"] == want.num_voxels
         assert set(base["planning"]) == {"command_mean", "constant_velocity_uses_ego_state"}
         assert base["planning"]["command_mean"]["l2"]["prefix_mean"]["1s"] >= 0
         assert set(base["forecasting"]) == {"prior", "copy_paste_oracle"}
