@@ -30,7 +30,8 @@ sample's ``mask_camera`` flag is True; labels are pooled to the prediction grid 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, make_dataclass
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -51,7 +52,7 @@ from model.output import ModelOutput
 from model.planning_loss import planning_loss_sample
 from model.splat import splat_gaussians
 
-__all__ = ["LossTerm", "LossOutput", "FutureReference", "compute_losses"]
+__all__ = ["LossTerm", "LossOutput", "FutureReference", "TermSpec", "LOSS_TERMS", "compute_losses"]
 
 
 @dataclass(frozen=True)
@@ -74,30 +75,6 @@ class LossTerm:
 
 
 @dataclass(frozen=True)
-class LossOutput:
-    """All terms and their weighted sum ``total`` (always differentiable, possibly 0)."""
-
-    total: Tensor
-    occupancy: LossTerm
-    occupancy_lovasz: LossTerm
-    detection_cls: LossTerm
-    detection_box: LossTerm
-    map_cls: LossTerm
-    map_points: LossTerm
-    motion: LossTerm
-    motion_cls: LossTerm
-    planning: LossTerm
-    future_occupancy: LossTerm
-    future_lovasz: LossTerm
-    future_representation: LossTerm
-    flow: LossTerm
-
-    def terms(self) -> tuple[tuple[str, LossTerm], ...]:
-        """``(name, term)`` for every term, in declaration order (for logging)."""
-        return tuple((f.name, getattr(self, f.name)) for f in fields(self) if f.name != "total")
-
-
-@dataclass(frozen=True)
 class FutureReference:
     """Gaussians computed from future observations (the paper's r̂), for ``J_re``.
 
@@ -110,24 +87,226 @@ class FutureReference:
     valid: Tensor
 
 
-class _Acc:
-    """Collects per-sample values of one term."""
+@dataclass(frozen=True)
+class _Inputs:
+    """What every group of terms reads: the forward pass, the batch, the configuration."""
 
-    def __init__(self) -> None:
-        self.values: list[Tensor] = []
+    output: ModelOutput
+    batch: Batch
+    cfg: GaussianADConfig
+    future_reference: FutureReference | None
+    pool: tuple[int, int, int]
+    class_weights: Tensor | None
 
-    def add(self, v: Tensor) -> None:
-        self.values.append(v)
 
-    def term(self, weight: float, like: Tensor) -> LossTerm:
-        if not self.values:
-            return LossTerm(like.new_zeros(()), weight, 0)
-        return LossTerm(torch.stack(self.values).mean(), weight, len(self.values))
+_Values = dict[str, list[Tensor]]
+"""Per-sample values of the terms a group computes, by term name."""
+
+
+def _current_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
+    """Cross-entropy and Lovász on the current occupancy, inside ``mask_camera`` where asked."""
+    lc, batch, sup = x.cfg.loss, x.batch, x.batch.supervision
+    values: _Values = {"occupancy": [], "occupancy_lovasz": []}
+    use_cam = sup.mask_camera & lc.use_camera_mask
+    valid = torch.where(use_cam[:, None, None, None], batch.mask_camera, torch.ones_like(batch.mask_camera))
+    labels, pvalid = pool_labels(batch.occ_semantics, valid, x.pool)
+    sel = torch.nonzero(sup.occupancy, as_tuple=False)[:, 0]
+    occ = occupancy_loss(x.output.occ_log_probs[sel], labels[sel], pvalid[sel], x.class_weights,
+                         bool(lc.occ_lovasz_weight))
+    for i in range(sel.numel()):
+        if bool(occ.has[i]):
+            values["occupancy"].append(occ.ce[i])
+            values["occupancy_lovasz"].append(occ.lovasz[i])
+    return values
+
+
+def _detection_and_motion(x: _Inputs, active: frozenset[str]) -> _Values:
+    """Detection focal / box L1 and motion WTA / mode CE; both share one Hungarian assignment."""
+    lc, batch, sup, out = x.cfg.loss, x.batch, x.batch.supervision, x.output
+    values: _Values = {"detection_cls": [], "detection_box": [], "motion": [], "motion_cls": []}
+    need_det = bool(active & {"detection_cls", "detection_box"})
+    need_motion = bool(active & {"motion", "motion_cls"})
+    valid_boxes = batch.gt_box_mask & (batch.gt_labels >= 0)
+    for i in range(batch.batch_size):
+        want_det, want_motion = need_det and bool(sup.detection[i]), need_motion and bool(sup.motion[i])
+        if not (want_det or want_motion):
+            continue
+        match: BoxMatch = match_boxes(out.detection, i, batch.gt_boxes[i], batch.gt_velocity[i],
+                                      batch.gt_labels[i], valid_boxes[i], lc.det_cls_weight or 1.0,
+                                      lc.det_box_weight or 1.0, lc.focal_alpha, lc.focal_gamma)
+        if want_det:
+            cls, box = detection_loss_sample(out.detection, i, match, batch.gt_boxes[i], batch.gt_velocity[i],
+                                             batch.gt_labels[i], lc.det_velocity_weight, lc.focal_alpha,
+                                             lc.focal_gamma)
+            values["detection_cls"].append(cls)
+            if match.num_targets:
+                values["detection_box"].append(box)
+        if want_motion:
+            mot = motion_loss_sample(out.motion, i, match, batch.gt_boxes[i], batch.gt_future[i],
+                                     batch.gt_future_mask[i])
+            if mot is not None:
+                values["motion"].append(mot[0])
+                values["motion_cls"].append(mot[1])
+    return values
+
+
+def _vector_map(x: _Inputs, active: frozenset[str]) -> _Values:
+    """Map element focal and permutation-invariant point L1."""
+    lc, batch = x.cfg.loss, x.batch
+    values: _Values = {"map_cls": [], "map_points": []}
+    for i in torch.nonzero(batch.supervision.map, as_tuple=False)[:, 0].tolist():
+        cls, pts, n = map_loss_sample(x.output.map, i, batch.map_polylines[i], batch.map_labels[i],
+                                      batch.map_mask[i], x.cfg.model.heads.map_range, lc.map_cls_weight or 1.0,
+                                      lc.map_pts_weight or 1.0, lc.focal_alpha, lc.focal_gamma)
+        values["map_cls"].append(cls)
+        if n:
+            values["map_points"].append(pts)
+    return values
+
+
+def _planning(x: _Inputs, active: frozenset[str]) -> _Values:
+    """Waypoint L1 (+ yaw) over the samples with at least one valid future step."""
+    batch = x.batch
+    values: _Values = {"planning": []}
+    for i in range(batch.batch_size):
+        if bool(batch.supervision.planning[i]) and bool(batch.ego_future_mask[i].any()):
+            values["planning"].append(planning_loss_sample(x.output.waypoints[i], batch.ego_future[i],
+                                                           batch.ego_future_mask[i], x.cfg.loss.plan_yaw_weight))
+    return values
+
+
+def _future_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
+    """The future scene against future labels: per sample, the mean over its supervised steps.
+
+    Our label store holds future occupancy in the current ego frame; the planned Gaussians are
+    brought back through the true future pose so the plan still shapes the loss. A step counts only
+    where both the future labels and the ego's true pose exist: a masked waypoint is padding, and
+    comparing through it would train the plan on zeros.
+    """
+    lc, batch, b = x.cfg.loss, x.batch, x.batch.batch_size
+    future_sets = (x.output.future_planned if lc.future_labels_in_future_frame
+                   else planned_in_true_current(x.output.future_planned, batch.ego_future, batch.ego_from_lidar))
+    steps = min(len(future_sets), batch.future_semantics.shape[1])
+    per_sample: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(b)]
+    for k in range(steps):
+        if k + 1 not in lc.future_loss_steps:
+            continue
+        want = batch.supervision.future_occupancy & batch.future_valid[:, k] & batch.ego_future_mask[:, k]
+        if not bool(want.any()):
+            continue
+        sel = torch.nonzero(want, as_tuple=False)[:, 0]
+        lp = _splat_log_probs(_take(future_sets[k], sel), x.cfg)
+        labels, pvalid = pool_labels(batch.future_semantics[sel, k],
+                                     torch.ones_like(batch.future_semantics[sel, k], dtype=torch.bool), x.pool)
+        occ = occupancy_loss(lp, labels, pvalid, x.class_weights, bool(lc.future_lovasz_weight))
+        for j, i in enumerate(sel.tolist()):
+            if bool(occ.has[j]):
+                per_sample[i].append((occ.ce[j], occ.lovasz[j]))
+    values: _Values = {"future_occupancy": [], "future_lovasz": []}
+    for items in per_sample:
+        if items:
+            values["future_occupancy"].append(torch.stack([c for c, _ in items]).mean())
+            values["future_lovasz"].append(torch.stack([v for _, v in items]).mean())
+    return values
+
+
+def _future_representation(x: _Inputs, active: frozenset[str]) -> _Values:
+    """The future scene against the representation from future observations (``J_re``)."""
+    ref, planned = x.future_reference, x.output.future_planned
+    values: _Values = {"future_representation": []}
+    if ref is None or not bool(ref.valid.any()):
+        return values
+    per_sample: list[list[Tensor]] = [[] for _ in range(x.batch.batch_size)]
+    for k in range(min(len(planned), len(ref.gaussians))):
+        if k + 1 not in x.cfg.loss.future_loss_steps:
+            continue
+        sel = torch.nonzero(ref.valid[:, k], as_tuple=False)[:, 0]
+        if sel.numel() == 0:
+            continue
+        lp = _splat_log_probs(_take(planned[k], sel), x.cfg)
+        with torch.no_grad():
+            target = _splat_log_probs(_take(ref.gaussians[k].detach(), sel), x.cfg).exp()
+        ce = -(target * lp).sum(-1).flatten(1).mean(1)
+        for j, i in enumerate(sel.tolist()):
+            per_sample[i].append(ce[j])
+    for items in per_sample:
+        if items:
+            values["future_representation"].append(torch.stack(items).mean())
+    return values
+
+
+def _flow(x: _Inputs, active: frozenset[str]) -> _Values:
+    """Optional direct supervision of the Gaussian flow by the label's voxel flow."""
+    mc, batch, out = x.cfg.model, x.batch, x.output
+    values: _Values = {"flow": []}
+    for i in torch.nonzero(batch.supervision.flow, as_tuple=False)[:, 0].tolist():
+        v = flow_loss_sample(out.gaussians.means[i], out.flow.displacements[i], batch.occ_semantics[i],
+                             batch.flow[i], mc.label_grid, mc.heads.dt)
+        if v is not None:
+            values["flow"].append(v)
+    return values
+
+
+@dataclass(frozen=True)
+class TermSpec:
+    """One row of :data:`LOSS_TERMS`.
+
+    Attributes:
+        name: the term's name (a :class:`LossOutput` field, ``loss/<name>`` in the training log).
+        weight: the :class:`model.config.LossConfig` field holding its weight.
+        flag: the supervision flag that gates it (``datatools.supervision.SUPERVISION_FLAGS``); None:
+            no flag, the group decides (``future_representation`` needs a :class:`FutureReference`).
+        group: the function computing it; terms that share work share their group (detection and
+            motion share the Hungarian matching), which runs once when any of its terms is active.
+    """
+
+    name: str
+    weight: str
+    flag: str | None
+    group: Callable[[_Inputs, frozenset[str]], _Values]
+
+
+LOSS_TERMS: tuple[TermSpec, ...] = (
+    TermSpec("occupancy", "occ_weight", "occupancy", _current_occupancy),
+    TermSpec("occupancy_lovasz", "occ_lovasz_weight", "occupancy", _current_occupancy),
+    TermSpec("detection_cls", "det_cls_weight", "detection", _detection_and_motion),
+    TermSpec("detection_box", "det_box_weight", "detection", _detection_and_motion),
+    TermSpec("map_cls", "map_cls_weight", "map", _vector_map),
+    TermSpec("map_points", "map_pts_weight", "map", _vector_map),
+    TermSpec("motion", "motion_weight", "motion", _detection_and_motion),
+    TermSpec("motion_cls", "motion_cls_weight", "motion", _detection_and_motion),
+    TermSpec("planning", "plan_weight", "planning", _planning),
+    TermSpec("future_occupancy", "future_occ_weight", "future_occupancy", _future_occupancy),
+    TermSpec("future_lovasz", "future_lovasz_weight", "future_occupancy", _future_occupancy),
+    TermSpec("future_representation", "future_repr_weight", None, _future_representation),
+    TermSpec("flow", "flow_weight", "flow", _flow),
+)
+"""Every term of the objective, in the order of :class:`LossOutput`, of its ``total`` and of the log."""
+
+_GROUPS: dict[Callable[[_Inputs, frozenset[str]], _Values], frozenset[str]] = {
+    group: frozenset(t.name for t in LOSS_TERMS if t.group is group) for group in dict.fromkeys(t.group for t in LOSS_TERMS)}
+"""Each group of terms (in table order) and the names of the terms it computes."""
+
+
+def _terms(self: Any) -> tuple[tuple[str, LossTerm], ...]:
+    """``(name, term)`` for every term, in :data:`LOSS_TERMS` order (for logging)."""
+    return tuple((t.name, getattr(self, t.name)) for t in LOSS_TERMS)
+
+
+LossOutput = make_dataclass(
+    "LossOutput", [("total", Tensor)] + [(t.name, LossTerm) for t in LOSS_TERMS], frozen=True,
+    namespace={"terms": _terms,
+               "__doc__": "All terms (one field per :data:`LOSS_TERMS` row, in its order) and their weighted "
+                          "sum ``total`` (always differentiable, possibly 0)."})
+LossOutput.__module__ = __name__
 
 
 def compute_losses(output: ModelOutput, batch: Batch, cfg: GaussianADConfig,
                    future_reference: FutureReference | None = None) -> LossOutput:
     """All loss terms of one forward pass.
+
+    A term is active when its weight is not 0 and its flag (if any) holds for some sample; each
+    group of :data:`LOSS_TERMS` with an active term runs once, in table order.
 
     Args:
         output: the model's :class:`ModelOutput` for ``batch``.
@@ -138,141 +317,32 @@ def compute_losses(output: ModelOutput, batch: Batch, cfg: GaussianADConfig,
         DataError: the batch's label grid does not match the configuration.
     """
     lc, mc = cfg.loss, cfg.model
-    sup = batch.supervision
     like = output.waypoints
-    b = batch.batch_size
     if batch.grid_shape != mc.label_grid.shape:
         raise DataError(f"batch label grid {batch.grid_shape} differs from the configured label grid "
                         f"{mc.label_grid.shape}", sample=",".join(batch.tokens), kind="bad_batch")
-    factor = pool_factor(batch.grid_shape, mc.grid.shape)
-    class_w = like.new_tensor(lc.occ_class_weights) if lc.occ_class_weights else None
-    accs = {f.name: _Acc() for f in fields(LossOutput) if f.name != "total"}
-
-    # Current occupancy.
-    if (lc.occ_weight or lc.occ_lovasz_weight) and bool(sup.occupancy.any()):
-        use_cam = sup.mask_camera & lc.use_camera_mask
-        valid = torch.where(use_cam[:, None, None, None], batch.mask_camera, torch.ones_like(batch.mask_camera))
-        labels, pvalid = pool_labels(batch.occ_semantics, valid, factor)
-        sel = torch.nonzero(sup.occupancy, as_tuple=False)[:, 0]
-        occ = occupancy_loss(output.occ_log_probs[sel], labels[sel], pvalid[sel], class_w, bool(lc.occ_lovasz_weight))
-        for i in range(sel.numel()):
-            if bool(occ.has[i]):
-                accs["occupancy"].add(occ.ce[i])
-                accs["occupancy_lovasz"].add(occ.lovasz[i])
-
-    # Detection and motion share the Hungarian assignment.
-    need_det = bool(lc.det_cls_weight or lc.det_box_weight) and bool(sup.detection.any())
-    need_motion = bool(lc.motion_weight or lc.motion_cls_weight) and bool(sup.motion.any())
-    if need_det or need_motion:
-        valid_boxes = batch.gt_box_mask & (batch.gt_labels >= 0)
-        for i in range(b):
-            want_det, want_motion = need_det and bool(sup.detection[i]), need_motion and bool(sup.motion[i])
-            if not (want_det or want_motion):
-                continue
-            match: BoxMatch = match_boxes(output.detection, i, batch.gt_boxes[i], batch.gt_velocity[i],
-                                          batch.gt_labels[i], valid_boxes[i], lc.det_cls_weight or 1.0,
-                                          lc.det_box_weight or 1.0, lc.focal_alpha, lc.focal_gamma)
-            if want_det:
-                cls, box = detection_loss_sample(output.detection, i, match, batch.gt_boxes[i], batch.gt_velocity[i],
-                                                 batch.gt_labels[i], lc.det_velocity_weight, lc.focal_alpha,
-                                                 lc.focal_gamma)
-                accs["detection_cls"].add(cls)
-                if match.num_targets:
-                    accs["detection_box"].add(box)
-            if want_motion:
-                mot = motion_loss_sample(output.motion, i, match, batch.gt_boxes[i], batch.gt_future[i],
-                                         batch.gt_future_mask[i])
-                if mot is not None:
-                    accs["motion"].add(mot[0])
-                    accs["motion_cls"].add(mot[1])
-
-    # Vector map.
-    if (lc.map_cls_weight or lc.map_pts_weight) and bool(sup.map.any()):
-        for i in torch.nonzero(sup.map, as_tuple=False)[:, 0].tolist():
-            cls, pts, n = map_loss_sample(output.map, i, batch.map_polylines[i], batch.map_labels[i], batch.map_mask[i],
-                                          mc.heads.map_range, lc.map_cls_weight or 1.0, lc.map_pts_weight or 1.0,
-                                          lc.focal_alpha, lc.focal_gamma)
-            accs["map_cls"].add(cls)
-            if n:
-                accs["map_points"].add(pts)
-
-    # Planning.
-    if lc.plan_weight and bool(sup.planning.any()):
-        for i in range(b):
-            if bool(sup.planning[i]) and bool(batch.ego_future_mask[i].any()):
-                accs["planning"].add(planning_loss_sample(output.waypoints[i], batch.ego_future[i],
-                                                          batch.ego_future_mask[i], lc.plan_yaw_weight))
-
-    # Future scene against future labels.
-    # Our label store holds future occupancy in the current ego frame; the planned Gaussians are
-    # brought back through the true future pose so the plan still shapes the loss.
-    # A step counts only where both the future labels and the ego's true pose exist: a masked
-    # waypoint is padding, and comparing through it would train the plan on zeros.
-    future_sets = (output.future_planned if lc.future_labels_in_future_frame
-                   else planned_in_true_current(output.future_planned, batch.ego_future, batch.ego_from_lidar))
-    if (lc.future_occ_weight or lc.future_lovasz_weight) and bool(sup.future_occupancy.any()):
-        steps = min(len(future_sets), batch.future_semantics.shape[1])
-        per_sample: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(b)]
-        for k in range(steps):
-            if k + 1 not in lc.future_loss_steps:
-                continue
-            want = sup.future_occupancy & batch.future_valid[:, k] & batch.ego_future_mask[:, k]
-            if not bool(want.any()):
-                continue
-            sel = torch.nonzero(want, as_tuple=False)[:, 0]
-            lp = _splat_log_probs(_take(future_sets[k], sel), cfg)
-            labels, pvalid = pool_labels(batch.future_semantics[sel, k],
-                                         torch.ones_like(batch.future_semantics[sel, k], dtype=torch.bool), factor)
-            occ = occupancy_loss(lp, labels, pvalid, class_w, bool(lc.future_lovasz_weight))
-            for j, i in enumerate(sel.tolist()):
-                if bool(occ.has[j]):
-                    per_sample[i].append((occ.ce[j], occ.lovasz[j]))
-        for items in per_sample:
-            if items:
-                accs["future_occupancy"].add(torch.stack([c for c, _ in items]).mean())
-                accs["future_lovasz"].add(torch.stack([v for _, v in items]).mean())
-
-    # Future scene against the representation from future observations.
-    if lc.future_repr_weight and future_reference is not None and bool(future_reference.valid.any()):
-        per_sample_re: list[list[Tensor]] = [[] for _ in range(b)]
-        for k in range(min(len(future_sets), len(future_reference.gaussians))):
-            if k + 1 not in lc.future_loss_steps:
-                continue
-            sel = torch.nonzero(future_reference.valid[:, k], as_tuple=False)[:, 0]
-            if sel.numel() == 0:
-                continue
-            lp = _splat_log_probs(_take(output.future_planned[k], sel), cfg)
-            with torch.no_grad():
-                target = _splat_log_probs(_take(future_reference.gaussians[k].detach(), sel), cfg).exp()
-            ce = -(target * lp).sum(-1).flatten(1).mean(1)
-            for j, i in enumerate(sel.tolist()):
-                per_sample_re[i].append(ce[j])
-        for items in per_sample_re:
-            if items:
-                accs["future_representation"].add(torch.stack(items).mean())
-
-    # Optional direct flow supervision.
-    if lc.flow_weight and bool(sup.flow.any()):
-        for i in torch.nonzero(sup.flow, as_tuple=False)[:, 0].tolist():
-            v = flow_loss_sample(output.gaussians.means[i], output.flow.displacements[i], batch.occ_semantics[i],
-                                 batch.flow[i], mc.label_grid, mc.heads.dt)
-            if v is not None:
-                accs["flow"].add(v)
-
-    weights = {
-        "occupancy": lc.occ_weight, "occupancy_lovasz": lc.occ_lovasz_weight, "detection_cls": lc.det_cls_weight,
-        "detection_box": lc.det_box_weight, "map_cls": lc.map_cls_weight, "map_points": lc.map_pts_weight,
-        "motion": lc.motion_weight, "motion_cls": lc.motion_cls_weight, "planning": lc.plan_weight,
-        "future_occupancy": lc.future_occ_weight, "future_lovasz": lc.future_lovasz_weight,
-        "future_representation": lc.future_repr_weight, "flow": lc.flow_weight,
-    }
-    terms = {name: acc.term(weights[name], like) for name, acc in accs.items()}
+    inputs = _Inputs(output, batch, cfg, future_reference, pool_factor(batch.grid_shape, mc.grid.shape),
+                     like.new_tensor(lc.occ_class_weights) if lc.occ_class_weights else None)
+    active = frozenset(t.name for t in LOSS_TERMS if getattr(lc, t.weight)
+                       and (t.flag is None or bool(getattr(batch.supervision, t.flag).any())))
+    values: _Values = {}
+    for group, names in _GROUPS.items():
+        if active & names:
+            values.update(group(inputs, active))
+    terms = {t.name: _term(values.get(t.name, []), getattr(lc, t.weight), like) for t in LOSS_TERMS}
     # The zero-times-output anchor keeps ``total`` differentiable when every term is absent.
     total = 0.0 * output.waypoints.sum()
-    for t in terms.values():
-        if t.samples:
-            total = total + t.weighted
+    for term in terms.values():
+        if term.samples:
+            total = total + term.weighted
     return LossOutput(total=total, **terms)
+
+
+def _term(values: list[Tensor], weight: float, like: Tensor) -> LossTerm:
+    """The mean over the contributing samples (0 with ``samples = 0`` when none)."""
+    if not values:
+        return LossTerm(like.new_zeros(()), weight, 0)
+    return LossTerm(torch.stack(values).mean(), weight, len(values))
 
 
 def _take(gs: GaussianSet, sel: Tensor) -> GaussianSet:

@@ -263,3 +263,20 @@ def test_class_weights_from_counts():
     assert len(cfg.loss.occ_class_weights) == 17
     with pytest.raises(ValueError, match="17 counts"):
         class_weights_from_counts([1, 2])
+
+
+def test_the_term_table_names_the_output_fields_and_the_weights():
+    from model.config import LossConfig
+    from model.losses import LOSS_TERMS, LossOutput
+    from model.train import LOSS_TERMS as LOGGED_TERMS
+
+    names = tuple(t.name for t in LOSS_TERMS)
+    assert len(set(names)) == len(names)
+    assert tuple(f.name for f in dataclasses.fields(LossOutput)) == ("total",) + names
+    out = LossOutput(total=torch.zeros(()), **{n: object() for n in names})
+    assert tuple(n for n, _ in out.terms()) == names == LOGGED_TERMS
+    weights = {f.name for f in dataclasses.fields(LossConfig)}
+    assert all(t.weight in weights for t in LOSS_TERMS)
+    flags = {n for ts in _GATES.values() for n in ts}
+    assert {t.name for t in LOSS_TERMS if t.flag is not None} == flags | {"flow"}
+    assert all(t.name in _GATES[t.flag] for t in LOSS_TERMS if t.flag in _GATES)
