@@ -11,11 +11,11 @@ Units: metres, seconds, radians. Frames: the current keyframe's ego frame unless
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Union
 
 from datatools.grid import DEFAULT_GRID, GridSpec
+from model.config_io import apply_overrides, from_dict, to_dict
 
 DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
 """Valid ``model.backbone.dcn_impl`` values (see :mod:`model.deform_conv`)."""
@@ -356,134 +356,17 @@ def build_config(name: str, overrides: Mapping[str, OverrideValue] | None = None
     Args:
         name: ``"tiny"`` or ``"paper"``.
         overrides: e.g. ``{"model.num_gaussians": "2048", "model.grid.voxel_size": "1,1,1",
-            "loss.occ_weight": 2}``. Strings are parsed to the field's type (``"true"``/``"false"``
-            for booleans, comma-separated values for tuples); other values must already have it.
+            "loss.occ_weight": 2}``. Strings are parsed to the field's type, other values must
+            already have it (the rules are :mod:`model.config_io`'s).
     Raises:
         ValueError: unknown preset, unknown key (the message lists the valid ones), bad value, or a
             combination that cannot work (e.g. a prediction grid that does not tile the label grid).
     """
     if name not in _PRESETS:
         raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(_PRESETS)}")
-    cfg = _PRESETS[name]()
-    # A grid's fields are set together: one at a time, a new range with the old voxel (or the other
-    # corner) may not be a whole number of voxels although the finished grid is.
-    grids: dict[str, dict[str, OverrideValue]] = {}
-    for key, value in (overrides or {}).items():
-        prefix, _, leaf = key.rpartition(".")
-        if prefix and isinstance(_lookup(cfg, prefix.split(".")), GridSpec):
-            grids.setdefault(prefix, {})[leaf] = value
-        else:
-            cfg = _set_path(cfg, key.split("."), value, key)
-    for prefix, fields in grids.items():
-        cfg = _set_path(cfg, prefix.split("."), fields, prefix)
-    return _validated(cfg)
-
-
-def _lookup(obj: Any, parts: list[str]) -> Any:
-    for part in parts:
-        if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
-            return None
-        obj = getattr(obj, part)
-    return obj
-
-
-def _grid_with(grid: GridSpec, fields: Mapping[str, OverrideValue], key: str) -> GridSpec:
-    hints = typing.get_type_hints(GridSpec)
-    unknown = set(fields) - set(hints)
-    if unknown:
-        raise ValueError(f"unknown config key {key}.{sorted(unknown)[0]}: GridSpec has no such field "
-                         f"(known: {', '.join(hints)})")
-    values = {name: _parse_value(fields[name], hints[name], f"{key}.{name}") if name in fields
-              else getattr(grid, name) for name in hints}
-    try:
-        return GridSpec(**values)
-    except ValueError as exc:
-        raise ValueError(f"config key {key!r}: {exc}") from exc
-
-
-def _set_path(obj: Any, parts: list[str], value: OverrideValue, full_key: str) -> Any:
-    names = [f.name for f in dataclasses.fields(obj)]
-    head = parts[0]
-    if head not in names or (head == "name" and isinstance(obj, GaussianADConfig)):
-        known = ", ".join(n for n in names if not (n == "name" and isinstance(obj, GaussianADConfig)))
-        raise ValueError(f"unknown config key {full_key!r}: {type(obj).__name__} has no field {head!r} "
-                         f"(known: {known})")
-    current = getattr(obj, head)
-    hint = typing.get_type_hints(type(obj))[head]
-    if len(parts) > 1:
-        if not dataclasses.is_dataclass(current):
-            raise ValueError(f"config key {full_key!r}: {head!r} is a {hint} value, it has no sub-keys")
-        new = _set_path(current, parts[1:], value, full_key)
-    elif isinstance(current, GridSpec) and isinstance(value, Mapping):
-        new = _grid_with(current, value, full_key)
-    else:
-        if dataclasses.is_dataclass(current):
-            sub = ", ".join(f.name for f in dataclasses.fields(current))
-            raise ValueError(f"config key {full_key!r} names a group; set one of its fields ({sub})")
-        new = _parse_value(value, hint, full_key)
-    try:
-        return dataclasses.replace(obj, **{head: new})
-    except ValueError as exc:
-        raise ValueError(f"config key {full_key!r}: {exc}") from exc
-
-
-def _parse_value(value: OverrideValue, hint: Any, key: str) -> Any:
-    origin = typing.get_origin(hint)
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if isinstance(value, str):
-            text = value.strip().strip("()[]")
-            items: list[Any] = [v.strip() for v in text.split(",") if v.strip()] if text else []
-        elif isinstance(value, (tuple, list)):
-            items = list(value)
-        else:
-            raise ValueError(f"config key {key!r} needs a tuple, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            elem_types = [args[0]] * len(items)
-        else:
-            if len(items) != len(args):
-                raise ValueError(f"config key {key!r} needs {len(args)} values, got {len(items)}: {value!r}")
-            elem_types = list(args)
-        return tuple(_parse_scalar(v, t, key) for v, t in zip(items, elem_types))
-    return _parse_scalar(value, hint, key)
-
-
-def _parse_scalar(value: Any, typ: Any, key: str) -> Any:
-    if typ is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.strip().lower() in ("true", "1", "yes", "on"):
-            return True
-        if isinstance(value, str) and value.strip().lower() in ("false", "0", "no", "off"):
-            return False
-        raise ValueError(f"config key {key!r} needs a boolean (true/false), got {value!r}")
-    if typ is int:
-        if isinstance(value, bool):
-            raise ValueError(f"config key {key!r} needs an integer, got {value!r}")
-        if isinstance(value, int):
-            return value
-        if isinstance(value, str):
-            try:
-                return int(value.strip().replace("_", ""))
-            except ValueError:
-                pass
-        raise ValueError(f"config key {key!r} needs an integer, got {value!r}")
-    if typ is float:
-        if isinstance(value, bool):
-            raise ValueError(f"config key {key!r} needs a number, got {value!r}")
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value.strip())
-            except ValueError:
-                pass
-        raise ValueError(f"config key {key!r} needs a number, got {value!r}")
-    if typ is str:
-        if isinstance(value, str):
-            return value
-        raise ValueError(f"config key {key!r} needs a string, got {value!r}")
-    raise ValueError(f"config key {key!r} has a type ({typ}) that cannot be overridden")
+    # All fields of one dataclass are applied together: one at a time, a grid's new range with its old
+    # voxel (or the other corner) may not be a whole number of voxels although the finished grid is.
+    return _validated(apply_overrides(_PRESETS[name](), overrides, fixed=("name",)))
 
 
 def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
@@ -551,39 +434,9 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
 
 def config_to_dict(cfg: Any) -> Any:
     """A config (or any part of it) -> plain JSON-able dict (checkpoints record it)."""
-    if isinstance(cfg, GridSpec):
-        return {"range_min": list(cfg.range_min), "range_max": list(cfg.range_max),
-                "voxel_size": list(cfg.voxel_size)}
-    if dataclasses.is_dataclass(cfg):
-        return {f.name: config_to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
-    if isinstance(cfg, tuple):
-        return list(cfg)
-    return cfg
+    return to_dict(cfg)
 
 
 def config_from_dict(data: Mapping[str, Any]) -> GaussianADConfig:
     """Inverse of :func:`config_to_dict`; unknown keys raise ValueError."""
-    return _validated(_from_dict(GaussianADConfig, data, ""))
-
-
-def _from_dict(cls: Any, data: Any, prefix: str) -> Any:
-    if cls is GridSpec:
-        return GridSpec(tuple(data["range_min"]), tuple(data["range_max"]), tuple(data["voxel_size"]))
-    if not isinstance(data, Mapping):
-        raise ValueError(f"config {prefix or 'root'} must be a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f"unknown config keys under {prefix or 'root'}: {sorted(unknown)}")
-    kwargs = {}
-    for name in names & set(data):
-        hint = hints[name]
-        key = f"{prefix}.{name}" if prefix else name
-        if dataclasses.is_dataclass(hint) or hint is GridSpec:
-            kwargs[name] = _from_dict(hint, data[name], key)
-        elif name == "name" and cls is GaussianADConfig:
-            kwargs[name] = str(data[name])
-        else:
-            kwargs[name] = _parse_value(data[name], hint, key)
-    return cls(**kwargs)
+    return _validated(from_dict(GaussianADConfig, data))

@@ -7,11 +7,11 @@ value that does not parse to that type is an error that lists the valid keys.
 
 from __future__ import annotations
 
-import dataclasses
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Union
+
+from model.config_io import apply_overrides, from_dict, to_dict
 
 __all__ = ["TrainConfig", "build_train_config", "preset_train_config", "train_config_from_dict", "AMP_MODES",
            "RESUME_DATA_MODES"]
@@ -130,45 +130,7 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         """Plain JSON-able dict (tuples become lists); inverse of :func:`train_config_from_dict`."""
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-                for f in dataclasses.fields(self)}
-
-
-def _known() -> str:
-    return ", ".join(f.name for f in dataclasses.fields(TrainConfig))
-
-
-def _parse(value: Any, hint: Any, key: str) -> Any:
-    if typing.get_origin(hint) is tuple:
-        items = value.strip().strip("()[]").split(",") if isinstance(value, str) else list(value)
-        args = typing.get_args(hint)
-        if len(items) != len(args):
-            raise ValueError(f"train.{key} needs {len(args)} comma-separated values, got {value!r}")
-        return tuple(_parse(v.strip() if isinstance(v, str) else v, t, key) for v, t in zip(items, args))
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        text = str(value).strip().lower()
-        if text in ("true", "1", "yes", "on"):
-            return True
-        if text in ("false", "0", "no", "off"):
-            return False
-        raise ValueError(f"train.{key} needs true/false, got {value!r}")
-    if hint is int:
-        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-            raise ValueError(f"train.{key} needs an integer, got {value!r}")
-        try:
-            return int(str(value).replace("_", "")) if isinstance(value, str) else int(value)
-        except ValueError:
-            raise ValueError(f"train.{key} needs an integer, got {value!r}") from None
-    if hint is float:
-        if isinstance(value, bool):
-            raise ValueError(f"train.{key} needs a number, got {value!r}")
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"train.{key} needs a number, got {value!r}") from None
-    return str(value)
+        return to_dict(self)
 
 
 def build_train_config(overrides: Union[Mapping[str, Any], None] = None,
@@ -177,20 +139,13 @@ def build_train_config(overrides: Union[Mapping[str, Any], None] = None,
 
     Args:
         overrides: ``{"steps": "200", "lr": 1e-4, ...}``; keys may carry the ``train.`` prefix the
-            command line uses. Strings are parsed to the field's type.
+            command line uses. Strings are parsed to the field's type (the rules are
+            :mod:`model.config_io`'s).
         base: the config to start from (defaults).
     Raises:
         ValueError: unknown key (the message lists the valid ones), unparsable or invalid value.
     """
-    cfg = base or TrainConfig()
-    hints = typing.get_type_hints(TrainConfig)
-    changes = {}
-    for raw_key, value in (overrides or {}).items():
-        key = raw_key[len("train."):] if raw_key.startswith("train.") else raw_key
-        if key not in hints:
-            raise ValueError(f"unknown train config key {raw_key!r} (known: {_known()})")
-        changes[key] = _parse(value, hints[key], key)
-    return dataclasses.replace(cfg, **changes)
+    return apply_overrides(base or TrainConfig(), overrides, what="train config", root="train")
 
 
 def preset_train_config(preset: str) -> TrainConfig:
@@ -215,4 +170,4 @@ def preset_train_config(preset: str) -> TrainConfig:
 
 def train_config_from_dict(data: Mapping[str, Any]) -> TrainConfig:
     """Rebuild a config recorded by :meth:`TrainConfig.to_dict` (unknown keys raise ValueError)."""
-    return build_train_config(dict(data))
+    return from_dict(TrainConfig, data, what="train config")

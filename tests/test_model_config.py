@@ -56,7 +56,7 @@ def test_overrides_parse_strings_and_native_values():
     ("model.backbone", "x", "names a group"),
     ("model.grid.voxel_size", "0.7,1,1", "whole number of voxels"),
     ("model.grid.voxel_size", "0.4,0.4,0.4", "integer multiple"),
-    ("model.backbone.dcn_stages", "true,true", "needs 4 values"),
+    ("model.backbone.dcn_stages", "true,true", "needs 4 comma-separated values"),
     ("model.backbone.dcn_stages", "false,false,true,true", "bottleneck"),   # tiny is a ResNet-18
     ("model.backbone.dcn_impl", "cuda", "dcn_impl must be one of"),
     ("name", "paper", "unknown config key"),
