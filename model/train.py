@@ -68,6 +68,7 @@ from model.distributed import (
 )
 from model.gaussianad import build_model, compute_losses
 from model.loader import DataSource, StreamConfig, build_loader
+from model.losses import LOSS_TERMS as _TERM_TABLE
 from model.occupancy import NUM_OCC_CHANNELS
 from model.schedule import CosineSchedule, bounded_warmup
 from model.temporal import TemporalFrame, TemporalState
@@ -77,10 +78,8 @@ from model.weights import random_frozen_backbone
 __all__ = ["TrainRun", "TrainSummary", "TrainingDiverged", "train", "build_optimizer", "resolve_resume",
            "stream_config", "parameter_checksum", "LOSS_TERMS", "RESUMABLE_CHANGES"]
 
-LOSS_TERMS: tuple[str, ...] = (
-    "occupancy", "occupancy_lovasz", "detection_cls", "detection_box", "map_cls", "map_points", "motion",
-    "motion_cls", "planning", "future_occupancy", "future_lovasz", "future_representation", "flow")
-"""The terms of :class:`model.losses.LossOutput`, in its order (the log's ``loss/<term>`` keys)."""
+LOSS_TERMS: tuple[str, ...] = tuple(t.name for t in _TERM_TABLE)
+"""The names of :data:`model.losses.LOSS_TERMS`, in its order (the log's ``loss/<term>`` keys)."""
 
 RESUMABLE_CHANGES: frozenset[str] = frozenset({
     "steps", "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "tensorboard", "device",

@@ -131,7 +131,7 @@ def _check_real_groups(src, kfs, sems, ex) -> None:
     assert ag["future_valid"].sum(axis=0).tolist() == [len(mine & s) for s in later]
     # flow: zero on the voxels outside every annotated box (nothing else moves), non-zero in some boxes
     flow = ex.label_arrays["flow"].astype(np.float32)
-    occ = np.argwhere(sems[0] != 17)
+    occ = np.argwhere(sems[0] != OCC_EMPTY)
     owner = points_in_boxes(DEFAULT_GRID.index_to_center(occ), now.boxes.center, now.boxes.size + 1.0, now.boxes.yaw)
     outside = tuple(occ[owner < 0].T)
     assert len(occ[owner < 0]) > 1000 and not flow[outside].any()

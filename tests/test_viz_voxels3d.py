@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datatools.classes import OCC_COLORS, OCC_EMPTY
+from datatools.classes import OCC_COLORS, OCC_EMPTY, SEMANTIC_CLASSES
 from datatools.grid import DEFAULT_GRID
 from datatools.viz.image_io import write_png
 from datatools.viz.legend import TITLE_HEIGHT
@@ -151,4 +151,4 @@ def test_an_empty_grid_renders_as_background_only():
     overlay[height - 24:, :] = True                            # the "N occupied voxels" line
     assert where[~overlay].mean() > 0.4                        # the floor covers much of the rest
     assert (empty[where & ~overlay] == BACKGROUND).all()
-    assert not _matches(empty, np.concatenate([_shaded(c) for c in range(1, 17)]))[~overlay].any()
+    assert not _matches(empty, np.concatenate([_shaded(c) for c in SEMANTIC_CLASSES]))[~overlay].any()
