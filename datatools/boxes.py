@@ -1,6 +1,6 @@
 """3D boxes: a small typed structure plus vectorised corners and points-in-boxes.
 
-Box convention (README "Conventions")::
+Box convention (docs/design.md "Conventions")::
 
               +y (left)
                ^

@@ -1,6 +1,6 @@
 """Pure geometry: rigid transforms, quaternions, yaw, and point transforms.
 
-Conventions (one source of truth, README "Conventions"):
+Conventions (one source of truth, docs/design.md "Conventions"):
 
 - A rigid transform is a ``(4, 4)`` float64 matrix named ``target_from_source``: it maps homogeneous
   points of the ``source`` frame into the ``target`` frame, ``p_target = T @ p_source``. Chains read

@@ -1,6 +1,6 @@
 """The voxel grid: one source of truth for range, voxel size, shape and index <-> coordinate.
 
-Convention (see README "Conventions"): the grid is indexed ``[x, y, z]``; voxel ``i`` along an axis
+Convention (see docs/design.md "Conventions"): the grid is indexed ``[x, y, z]``; voxel ``i`` along an axis
 covers ``[min + i * v, min + (i + 1) * v)``; its centre is ``min + (i + 0.5) * v``. Coordinates are
 metres in the frame the labels live in (the keyframe's ego frame unless stated otherwise).
 """

@@ -1,7 +1,7 @@
 """The future-scene transform: predicted future Gaussians seen from the planned ego poses.
 
 A waypoint ``w_k = (x, y, yaw)`` is where the LiDAR origin will be at step ``k`` and the ego's heading
-change, both in the current ego frame (the label convention, VAD / ST-P3: README, Conventions). It is
+change, both in the current ego frame (the label convention, VAD / ST-P3: docs/design.md, Conventions). It is
 not the ego pose: the ego origin sits ``ego_from_lidar``'s translation ``l`` behind the LiDAR (0.94 m
 forward, 1.84 m up on nuScenes). The planned ego pose is therefore::
 
@@ -78,7 +78,7 @@ def planned_in_true_current(planned: tuple[GaussianSet, ...], true_waypoints: Te
                             ego_from_lidar: Tensor) -> tuple[GaussianSet, ...]:
     """Planned-frame Gaussians brought back to the current frame through the *true* future pose.
 
-    The label store resamples future occupancy into the current ego frame (README, ``future.npz``).
+    The label store resamples future occupancy into the current ego frame (docs/labels.md, ``future.npz``).
     Comparing those labels with ``T_true_k @ T_plan_k^-1 @ r^{T+k}`` keeps the paper's objective:
     a perfect plan makes the transform the identity, and any planning error displaces the
     predicted scene against its labels, so the loss gradient still reaches the waypoints.

@@ -1,6 +1,6 @@
 """Read-only view of a label store (the output of ``gaussianad-data build-occ``), as the shard writer needs it.
 
-The layout is the label store's published contract (README "Label store")::
+The layout is the label store's published contract (docs/labels.md "Output")::
 
     L/manifest.json                               grid, config, per-sample supervision flags
     L/<scene_name>/<sample_token>/labels.npz      occupancy group       -> shard member occ.npz

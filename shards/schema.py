@@ -2,7 +2,7 @@
 
 This table is the contract between the data side and the trainer. The writer checks the label
 store's arrays against it, ``verify`` checks every shard against it, the reader builds its typed
-samples from it, and the README's field list is rendered from it (:func:`schema_markdown`).
+samples from it, and the schema table in docs/shards.md is rendered from it (a test keeps them equal) (:func:`schema_markdown`).
 
 A sample is a group of tar members ``<sample_token>.<member>``. Member names have no dot before
 their extension (webdataset ends the key at the first dot). Array shapes use symbols:
@@ -306,7 +306,7 @@ def _shape_text(shape: tuple[Dim, ...]) -> str:
 
 
 def schema_markdown() -> str:
-    """The schema as Markdown tables (members, arrays, ``meta.json`` keys, flags), for the README."""
+    """The schema as Markdown tables (members, arrays, ``meta.json`` keys, flags), for docs/shards.md."""
     lines = [f"Schema version {SCHEMA_VERSION}. Tar member names are `<sample_token>.<member>`.", "",
              "| member | dtype | shape | frame / units | meaning |", "|---|---|---|---|---|"]
     for m in MEMBERS:

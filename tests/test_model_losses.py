@@ -239,7 +239,7 @@ def test_flow_target_is_constant_velocity_of_the_label_voxel():
 
 def test_future_representation_term_is_off_by_default_and_runs_when_weighted(run):
     cfg, batch, out, model = run
-    assert cfg.loss.future_repr_weight == 0.0    # the shards carry no future images (README)
+    assert cfg.loss.future_repr_weight == 0.0    # the shards carry no future images (docs/model.md)
     cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, future_repr_weight=0.5))
     images = batch.images[:, None].repeat(1, 2, 1, 1, 1, 1)          # two future keyframes' images
     proj = batch.img_from_ego[:, None].repeat(1, 2, 1, 1, 1)
