@@ -14,7 +14,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Union
 
+from datatools.classes import SEMANTIC_CLASSES
 from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.horizons import FUTURE_STEPS
 from model.config_io import apply_overrides, from_dict, to_dict
 
 DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
@@ -167,7 +169,7 @@ class HeadsConfig:
     map_points: int = 20
     map_range: tuple[float, float, float, float] = (-30.0, -15.0, 30.0, 15.0)
     num_modes: int = 6
-    future_steps: int = 6
+    future_steps: int = FUTURE_STEPS
     dt: float = 0.5
     planning_layers: int = 3
     use_ego_history: bool = False
@@ -421,8 +423,10 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
     if any(k < 1 or k > h.future_steps for k in cfg.loss.future_loss_steps):
         problems.append(f"loss.future_loss_steps must lie in 1..{h.future_steps}, got {cfg.loss.future_loss_steps}")
     weights = cfg.loss.occ_class_weights
-    if weights and len(weights) != 17:
-        problems.append(f"loss.occ_class_weights needs 17 values (classes 1..16, empty), got {len(weights)}")
+    channels = len(SEMANTIC_CLASSES) + 1           # the semantic classes, then empty (model.occupancy)
+    if weights and len(weights) != channels:
+        problems.append(f"loss.occ_class_weights needs {channels} values (classes 1..16, empty), "
+                        f"got {len(weights)}")
     for f in dataclasses.fields(cfg.loss):
         v = getattr(cfg.loss, f.name)
         if f.name.endswith("_weight") and isinstance(v, float) and v < 0:
