@@ -60,8 +60,8 @@ from train import measure_train_step  # noqa: E402
 
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from model.config import build_config, paper_config  # noqa: E402
-from model.deform_conv import ModulatedDeformConv2d, resolve_dcn_impl, torchvision_status  # noqa: E402
-from model.splat import splat  # noqa: E402
+from model.nn.deform_conv import ModulatedDeformConv2d, resolve_dcn_impl, torchvision_status  # noqa: E402
+from model.nn.splat import splat  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("splat", "dcn", "paper", "tiny", "jpeg", "ddp")
@@ -226,7 +226,7 @@ def _dcn_layer(rep: _Report, dev: torch.device, shape: tuple[int, int, int, int]
 
 def _backbone(rep: _Report, dev: torch.device, amp: str, repeats: int) -> None:
     """The paper's ResNet-101-DCN on six 896 x 1600 images, forward + backward, per DCN impl."""
-    from model.resnet import ResNet
+    from model.nn.resnet import ResNet
 
     m = paper_config().model
     impls = ["torch"] + (["torchvision"] if resolve_dcn_impl("auto") == "torchvision" else [])
@@ -268,8 +268,8 @@ def _paper_train(rep: _Report, dev: torch.device, batches: list[int], steps: int
 
 
 def _paper_infer(rep: _Report, dev: torch.device, prune_ratios: list[float], amp: str, repeats: int) -> None:
-    from model.gaussianad import build_model
-    from model.testing import make_synthetic_batch
+    from model.data.synthetic import make_synthetic_batch
+    from model.nn.gaussianad import build_model
 
     for ratio in prune_ratios:
         cfg = build_config("paper", {"model.prune_ratio": str(ratio)})
@@ -318,9 +318,9 @@ def _tiny(rep: _Report, dev: torch.device, manifest: Path, split: str, steps: in
     import shutil
 
     from model.config import build_config as build_model_config
-    from model.loader import build_loader, resolve_data_source
-    from model.train import TrainRun, stream_config, train
-    from model.train_config import build_train_config
+    from model.data.loader import build_loader, resolve_data_source
+    from model.train.loop import TrainRun, stream_config, train
+    from model.train.train_config import build_train_config
 
     data = resolve_data_source(manifest=str(manifest), split=split)
     model_cfg = build_model_config("tiny", dict(o.split("=", 1) for o in overrides))
@@ -425,11 +425,11 @@ def _ddp_one_rank(rep: _Report, dev: torch.device, steps: int, overrides: list[s
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
 
-    from model.distributed import touch_all_parameters
-    from model.gaussianad import build_model, compute_losses
-    from model.testing import make_synthetic_batch
-    from model.train import build_optimizer
-    from model.train_config import build_train_config
+    from model.data.synthetic import make_synthetic_batch
+    from model.nn.gaussianad import build_model, compute_losses
+    from model.train.distributed import touch_all_parameters
+    from model.train.loop import build_optimizer
+    from model.train.train_config import build_train_config
 
     cfg = build_config("tiny", dict(o.split("=", 1) for o in overrides))
     backend = "nccl" if dev.type == "cuda" else "gloo"

@@ -1,4 +1,4 @@
-"""Benchmark of the streaming training reader (model.loader) against pure JPEG decoding; prints JSON.
+"""Benchmark of the streaming training reader (model.data.loader) against pure JPEG decoding; prints JSON.
 
 For 1 and 2 DataLoader workers, in the same run and on the same shards:
 
@@ -42,8 +42,8 @@ from _common import label_groups  # noqa: E402
 from datatools.classes import OCC_EMPTY  # noqa: E402
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from datatools.supervision import SUPERVISION_FLAGS  # noqa: E402
-from model.loader import StreamConfig, build_loader  # noqa: E402
-from model.packed import choose_reduce  # noqa: E402
+from model.data.loader import StreamConfig, build_loader  # noqa: E402
+from model.data.packed import choose_reduce  # noqa: E402
 
 VERSION = "v1.0-synth"
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"

@@ -50,8 +50,8 @@ def _child(preset: str, device_name: str, steps: int, mode: str, mem_limit_gb: f
     import torch
 
     from model.config import build_config
-    from model.gaussianad import build_model, compute_losses
-    from model.testing import make_synthetic_batch
+    from model.data.synthetic import make_synthetic_batch
+    from model.nn.gaussianad import build_model, compute_losses
 
     if threads:
         torch.set_num_threads(threads)

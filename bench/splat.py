@@ -30,7 +30,7 @@ from _common import peak_rss_mb  # noqa: E402
 
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from model.config import paper_config  # noqa: E402
-from model.splat import gaussian_boxes, splat  # noqa: E402
+from model.nn.splat import gaussian_boxes, splat  # noqa: E402
 
 
 def splat_inputs(n: int, device: torch.device, seed: int = 0) -> list[torch.Tensor]:
@@ -64,7 +64,7 @@ def measure(n: int, device: torch.device, repeats: int) -> dict:
     cfg = paper_config().model.splat
     xs = splat_inputs(n, device)
     with torch.no_grad():
-        from model.gaussians import GaussianSet
+        from model.nn.gaussians import GaussianSet
 
         gs = GaussianSet(*xs[:4], xs[4], xs[4])
         _, radius = gaussian_boxes(xs[0], gs.covariances(), DEFAULT_GRID, cfg.cutoff_sigma, cfg.max_radius)

@@ -1,6 +1,6 @@
 """Benchmark of one training step (forward, losses, backward, AdamW) of a preset; prints JSON.
 
-The batch is the model package's self-consistent synthetic batch (``model.testing``), so the
+The batch is the model package's self-consistent synthetic batch (``model.data.synthetic``), so the
 number measures the model and the optimiser, not the loader (see ``bench/loader.py``). Reported:
 steps/s and samples/s after warm-up, and peak memory (resident set size on CPU, the CUDA caching
 allocator's peak on a GPU).
@@ -25,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from model.config import build_config  # noqa: E402
-from model.gaussianad import build_model, compute_losses  # noqa: E402
-from model.testing import make_synthetic_batch  # noqa: E402
-from model.train import build_optimizer  # noqa: E402
-from model.train_config import build_train_config  # noqa: E402
+from model.data.synthetic import make_synthetic_batch  # noqa: E402
+from model.nn.gaussianad import build_model, compute_losses  # noqa: E402
+from model.train.loop import build_optimizer  # noqa: E402
+from model.train.train_config import build_train_config  # noqa: E402
 
 
 def measure_train_step(preset: str, device: torch.device, amp: str = "off", batch_size: int = 1, steps: int = 3,

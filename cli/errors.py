@@ -8,7 +8,7 @@ The codes (documented in :mod:`cli` and ``docs/cli.md``):
   reports (``verify`` found bad shards, ``build-occ --strict`` met problems).
 - :data:`EXIT_USAGE` (2): a usage error, from click / typer: an unknown option or choice value, a bad
   number, a path that does not exist, an unknown override key.
-- :data:`EXIT_DIVERGED` (3): training diverged (``model.train.TrainingDiverged``: more non-finite
+- :data:`EXIT_DIVERGED` (3): training diverged (``model.train.loop.TrainingDiverged``: more non-finite
   steps than ``train.max_nonfinite``).
 """
 
@@ -39,7 +39,7 @@ def fail(message: object, code: int = EXIT_DATA) -> NoReturn:
 def _is_divergence(exc: BaseException) -> bool:
     # The trainer (and torch) is imported only by the commands that train; when it has not been
     # imported, nothing can have raised its exception.
-    trainer = sys.modules.get("model.train")
+    trainer = sys.modules.get("model.train.loop")
     return trainer is not None and isinstance(exc, trainer.TrainingDiverged)
 
 

@@ -47,8 +47,8 @@ def eval_command(
     baselines: bool = typer.Option(True, help="score the input-free baselines beside the model"),
 ) -> None:
     """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
-    from model.evaluate import EvalConfig, evaluate, format_table, training_split_source, write_report
-    from model.loader import resolve_data_source
+    from model.data.loader import resolve_data_source
+    from model.eval.evaluate import EvalConfig, evaluate, format_table, training_split_source, write_report
 
     if (shards is None) == (manifest is None):
         raise typer.BadParameter("give exactly one of --shards and --manifest")

@@ -5,7 +5,7 @@
 
     torchrun --nproc_per_node 8 -m cli.train --manifest S/manifest.json --split train --config paper ...
 
-Overrides are ``group.key=value`` words after the options: ``train.*`` (model.train_config.TrainConfig),
+Overrides are ``group.key=value`` words after the options: ``train.*`` (model.train.train_config.TrainConfig),
 ``model.*`` and ``loss.*`` (model.config). An unknown key is an error that lists the valid ones.
 """
 
@@ -61,10 +61,10 @@ def train_command(
 ) -> None:
     """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/ and TensorBoard events."""
     from model.config import build_config
-    from model.distributed import shutdown
-    from model.loader import resolve_data_source
-    from model.train import TrainRun, resolve_resume, train
-    from model.train_config import build_train_config, preset_train_config
+    from model.data.loader import resolve_data_source
+    from model.train.distributed import shutdown
+    from model.train.loop import TrainRun, resolve_resume, train
+    from model.train.train_config import build_train_config, preset_train_config
 
     if (shards is None) == (manifest is None):
         raise typer.BadParameter("give exactly one of --shards and --manifest")

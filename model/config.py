@@ -20,7 +20,7 @@ from datatools.horizons import FUTURE_STEPS
 from model.config_io import apply_overrides, from_dict, to_dict
 
 DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
-"""Valid ``model.backbone.dcn_impl`` values (see :mod:`model.deform_conv`)."""
+"""Valid ``model.backbone.dcn_impl`` values (see :mod:`model.nn.deform_conv`)."""
 
 __all__ = [
     "BackboneConfig", "FPNConfig", "EncoderConfig", "TemporalConfig", "SplatConfig", "HeadsConfig",
@@ -50,7 +50,7 @@ class BackboneConfig:
             weights.
         pretrained: path of a torchvision- or mmdet-style checkpoint to load ("" loads nothing).
         dcn_impl: deformable convolution kernels: ``auto`` (torchvision's when it works beside the
-            installed torch, else plain PyTorch), ``torchvision`` or ``torch`` (see model.deform_conv).
+            installed torch, else plain PyTorch), ``torchvision`` or ``torch`` (see model.nn.deform_conv).
     """
 
     depth: int = 101
@@ -120,13 +120,13 @@ class TemporalConfig:
 
 @dataclass(frozen=True)
 class SplatConfig:
-    """Gaussian-to-voxel splatting (see :mod:`model.splat`).
+    """Gaussian-to-voxel splatting (see :mod:`model.nn.splat`).
 
     Attributes:
         cutoff_sigma: a Gaussian reaches voxel centres within Mahalanobis distance ``k``.
         max_radius: cap (voxels) on the half-width of the box of voxels a Gaussian is tested against.
         chunk_pairs: (Gaussian, voxel) pairs processed at once; bounds the splatting memory.
-        eps: density floor of the empty-class rule (see :mod:`model.occupancy`).
+        eps: density floor of the empty-class rule (see :mod:`model.nn.occupancy`).
     """
 
     cutoff_sigma: float = 3.0
@@ -188,7 +188,7 @@ class ModelConfig:
             multiple of 32 runs; this one is used by benchmarks and synthetic batches).
         num_cameras: cameras per sample (6, order ``datatools.records.CAMERA_CHANNELS``).
         grid: the grid occupancy is predicted on (same range as ``label_grid``; its voxel must be an
-            integer multiple of the label voxel, labels are pooled to it, see :mod:`model.label_pool`).
+            integer multiple of the label voxel, labels are pooled to it, see :mod:`model.losses.label_pool`).
         label_grid: the grid of the label store (the batch's occupancy arrays).
         num_gaussians: Gaussians per sample.
         embed_dim: feature width of Gaussians, FPN and queries.
@@ -197,9 +197,9 @@ class ModelConfig:
         init_opacity: initial opacity.
         prune_ratio: fraction of Gaussians removed at inference, lowest semantic confidence first.
         init_from_labels: a fresh training run starts the learnable initial Gaussians on the
-            training split's per-voxel label prior (:meth:`model.gaussianad.GaussianAD.init_anchors_from_prior`)
+            training split's per-voxel label prior (:meth:`model.nn.gaussianad.GaussianAD.init_anchors_from_prior`)
             instead of the paper's uniform start, and the planner on the split's mean trajectory
-            (:meth:`~model.gaussianad.GaussianAD.init_plan_from_mean`); off in ``paper``, on in ``tiny``.
+            (:meth:`~model.nn.gaussianad.GaussianAD.init_plan_from_mean`); off in ``paper``, on in ``tiny``.
         prior_opacity / prior_logit: opacity and class logit of the Gaussians placed on the prior.
         prior_share: at most this share of ``num_gaussians`` is placed on the prior; the others keep
             the uniform start, free to draw what the prior cannot know (a building, a parked car).
@@ -238,8 +238,8 @@ class LossConfig:
             ``1..16, empty`` (current and future occupancy); empty tuple: derived from the training
             shards' label counts when ``occ_class_weights_from_labels`` is set, else all 1.
         occ_class_weights_from_labels: the trainer fills empty ``occ_class_weights`` with
-            ``model.occupancy_loss.class_weights_from_counts`` of the voxel counts of the shards it
-            trains on, and records them in the run's configuration (:mod:`model.class_weights`).
+            ``model.losses.occupancy_loss.class_weights_from_counts`` of the voxel counts of the shards it
+            trains on, and records them in the run's configuration (:mod:`model.losses.class_weights`).
         use_camera_mask: restrict occupancy losses to ``mask_camera`` where the sample has one.
         det_cls_weight / det_box_weight: detection focal and L1 terms.
         det_velocity_weight: weight of the velocity components inside the box L1.
@@ -312,7 +312,7 @@ def tiny_config() -> GaussianADConfig:
     initial Gaussians and the planner start from the training labels' priors (``init_from_labels``,
     ``prior_share``; the other half keep the uniform start, free to draw what the prior cannot know)
     and the planner reads the ego history (``use_ego_history``), which a single frame cannot show.
-    Its trainer defaults are :func:`model.train_config.preset_train_config`'s.
+    Its trainer defaults are :func:`model.train.train_config.preset_train_config`'s.
     """
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 0.5))
     model = ModelConfig(
@@ -423,7 +423,7 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
     if any(k < 1 or k > h.future_steps for k in cfg.loss.future_loss_steps):
         problems.append(f"loss.future_loss_steps must lie in 1..{h.future_steps}, got {cfg.loss.future_loss_steps}")
     weights = cfg.loss.occ_class_weights
-    channels = len(SEMANTIC_CLASSES) + 1           # the semantic classes, then empty (model.occupancy)
+    channels = len(SEMANTIC_CLASSES) + 1           # the semantic classes, then empty (model.nn.occupancy)
     if weights and len(weights) != channels:
         problems.append(f"loss.occ_class_weights needs {channels} values (classes 1..16, empty), "
                         f"got {len(weights)}")

@@ -58,7 +58,7 @@ def test_shards_and_manifest_together_are_a_usage_error(bad_manifest, tmp_path):
 
 
 def test_handle_errors_codes(capsys):
-    from model.train import TrainingDiverged
+    from model.train.loop import TrainingDiverged
 
     with pytest.raises(typer.Exit) as exit_:
         with handle_errors():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from datatools.boxes import box_corners
-from model.augment import (
+from model.data.augment import (
     ImageAug,
     apply_image_aug,
     centre_image_aug,
@@ -106,7 +106,7 @@ def test_sampled_augmentations_stay_in_range_and_are_reproducible():
 def test_the_device_warp_matches_opencv_and_keeps_the_corners():
     import torch
 
-    from model.augment import warp_images
+    from model.data.augment import warp_images
 
     k, ego_from_cam, corners, uv = _corner_pixels()
     img = _draw(uv)

@@ -13,8 +13,8 @@ import train_data
 
 from datatools.errors import DataError
 from datatools.supervision import SUPERVISION_FLAGS
-from model.loader import StreamConfig, build_loader, resolve_data_source, slot_shards
-from model.packed import choose_reduce
+from model.data.loader import StreamConfig, build_loader, resolve_data_source, slot_shards
+from model.data.packed import choose_reduce
 from shards.reader import open_shards
 
 

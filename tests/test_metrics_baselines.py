@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from datatools.classes import OCC_EMPTY
-from model.evaluate import BaselineReport, EvalReport, format_table
-from model.metrics.baselines import (
+from model.eval.evaluate import BaselineReport, EvalReport, format_table
+from model.eval.metrics.baselines import (
     constant_velocity_plan,
     fit_command_mean,
     fit_occupancy_prior,
     fit_training_priors,
 )
-from model.metrics.occupancy import occupancy_metrics
-from model.metrics.planning import PlanningAccumulator
+from model.eval.metrics.occupancy import occupancy_metrics
+from model.eval.metrics.planning import PlanningAccumulator
 
 
 def test_occupancy_prior_is_the_most_frequent_known_class_per_voxel():

@@ -10,7 +10,7 @@ import pytest
 
 from datatools.classes import DETECTION_CLASSES
 from datatools.geometry import invert_transform, quaternion_to_yaw, transform_from_pose
-from model.metrics.detection import (
+from model.eval.metrics.detection import (
     DetectionPrediction,
     evaluate_detection_from_arrays,
     evaluate_detection_with_dataroot,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.metrics.map_ap import MapAPAccumulator, average_precision, chamfer_distance, resample_polyline
+from model.eval.metrics.map_ap import MapAPAccumulator, average_precision, chamfer_distance, resample_polyline
 
 DIVIDER, CROSSING, BOUNDARY = 0, 1, 2
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from datatools.classes import OCC_EMPTY
-from model.metrics.forecasting import ForecastAccumulator
-from model.metrics.occupancy import OccupancyAccumulator, occupancy_metrics
+from model.eval.metrics.forecasting import ForecastAccumulator
+from model.eval.metrics.occupancy import OccupancyAccumulator, occupancy_metrics
 
 EMPTY, CAR, ROAD = OCC_EMPTY, 4, 11
 

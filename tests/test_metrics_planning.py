@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.metrics.planning import (
+from model.eval.metrics.planning import (
     EGO_CENTER_AHEAD,
     EGO_LENGTH,
     BevGrid,

@@ -10,10 +10,10 @@ from torch.nn import functional as F
 
 from datatools.errors import DataError
 from model.config import BackboneConfig
-from model.deform_conv import ModulatedDeformConv2d, deform_conv2d, resolve_dcn_impl
-from model.fpn import FPN
-from model.resnet import ResNet
-from model.weights import load_backbone_weights, remap_backbone_keys
+from model.nn.deform_conv import ModulatedDeformConv2d, deform_conv2d, resolve_dcn_impl
+from model.nn.fpn import FPN
+from model.nn.resnet import ResNet
+from model.nn.weights import load_backbone_weights, remap_backbone_keys
 
 
 class _Opaque:
@@ -145,7 +145,7 @@ def test_dcn_impl_is_explicit_logged_and_refused_when_unusable(caplog):
         assert ModulatedDeformConv2d(4, 4).impl == "torch"
         with pytest.raises(RuntimeError, match="torchvision unusable"):
             ModulatedDeformConv2d(4, 4, impl="torchvision")
-    with caplog.at_level(logging.INFO, logger="model.deform_conv"):
+    with caplog.at_level(logging.INFO, logger="model.nn.deform_conv"):
         net = ResNet(_cfg(50, width=16, dcn_stages=(False, False, True, True), dcn_impl="torch"))
     assert net.layer3[0].conv2.impl == "torch" and net.layer4[2].conv2.impl == "torch"
     assert any("deformable convolution: torch (asked torch" in r.getMessage() for r in caplog.records)

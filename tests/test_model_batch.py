@@ -12,9 +12,9 @@ from datatools.boxes import points_in_boxes
 from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from datatools.supervision import SUPERVISION_FLAGS
-from model.batch import TENSOR_FIELDS, Batch, Supervision
 from model.config import build_config
-from model.testing import make_synthetic_batch
+from model.data.batch import TENSOR_FIELDS, Batch, Supervision
+from model.data.synthetic import make_synthetic_batch
 
 
 @pytest.fixture(scope="module")

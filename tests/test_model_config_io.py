@@ -8,7 +8,7 @@ import pytest
 
 from model.config import build_config
 from model.config_io import apply_overrides, from_dict, parse_value, to_dict
-from model.train_config import build_train_config
+from model.train.train_config import build_train_config
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,10 +10,10 @@ import torch
 
 from datatools.classes import OCC_EMPTY
 from model.config import build_config, tiny_config
-from model.gaussianad import FutureReference, build_model, compute_losses
-from model.occupancy import NUM_OCC_CHANNELS
-from model.pruning import semantic_confidence
-from model.testing import make_synthetic_batch
+from model.data.synthetic import make_synthetic_batch
+from model.nn.gaussianad import FutureReference, build_model, compute_losses
+from model.nn.occupancy import NUM_OCC_CHANNELS
+from model.nn.pruning import semantic_confidence
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
@@ -170,8 +170,8 @@ def test_temporal_state_and_scene_reset(small):
 
 def test_neck_tokens_sit_on_their_bev_columns():
     from datatools.grid import DEFAULT_GRID, GridSpec
-    from model.gaussians import GaussianSet
-    from model.neck import SparseNeck
+    from model.nn.gaussians import GaussianSet
+    from model.nn.neck import SparseNeck
 
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 1.0))
     neck = SparseNeck(8, grid, 1.0)
@@ -189,7 +189,7 @@ def test_neck_tokens_sit_on_their_bev_columns():
 
 
 def test_history_continues_only_into_the_keyframe_that_follows_it():
-    from model.temporal import TemporalFrame, TemporalState, advance_history
+    from model.nn.temporal import TemporalFrame, TemporalState, advance_history
 
     frame = TemporalFrame(torch.zeros(2, 5, 3), torch.zeros(2, 5, 4), torch.ones(2, dtype=torch.bool))
     eye, going_on = torch.eye(4).repeat(2, 1, 1), torch.zeros(2, dtype=torch.bool)

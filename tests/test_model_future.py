@@ -11,12 +11,12 @@ import torch
 import train_data
 
 from model.config import build_config
-from model.future import ego_poses_from_waypoints, to_frames, to_planned_frames
-from model.gaussianad import build_model, compute_losses
-from model.gaussians import GaussianSet
-from model.loader import StreamConfig, build_loader
-from model.quaternion import normalize_quaternion
-from model.testing import make_synthetic_batch
+from model.data.loader import StreamConfig, build_loader
+from model.data.synthetic import make_synthetic_batch
+from model.nn.future import ego_poses_from_waypoints, to_frames, to_planned_frames
+from model.nn.gaussianad import build_model, compute_losses
+from model.nn.gaussians import GaussianSet
+from model.nn.quaternion import normalize_quaternion
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 

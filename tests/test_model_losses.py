@@ -13,18 +13,18 @@ import torch
 from datatools.classes import OCC_EMPTY
 from datatools.supervision import OCC_UNKNOWN
 from model.config import build_config
-from model.detection import DetectionOutput
-from model.detection_loss import detection_loss_sample, match_boxes
-from model.gaussianad import build_model, compute_losses
-from model.label_pool import pool_labels
-from model.map_loss import polyline_orders
-from model.matching import hungarian_match
-from model.motion import MotionOutput
-from model.motion_loss import motion_loss_sample
-from model.occupancy import NUM_OCC_CHANNELS, occupancy_log_probs
-from model.occupancy_loss import lovasz_softmax, lovasz_softmax_reference, occupancy_loss
-from model.planning_loss import planning_loss_sample
-from model.testing import make_synthetic_batch
+from model.data.synthetic import make_synthetic_batch
+from model.losses.detection_loss import detection_loss_sample, match_boxes
+from model.losses.label_pool import pool_labels
+from model.losses.map_loss import polyline_orders
+from model.losses.matching import hungarian_match
+from model.losses.motion_loss import motion_loss_sample
+from model.losses.occupancy_loss import lovasz_softmax, lovasz_softmax_reference, occupancy_loss
+from model.losses.planning_loss import planning_loss_sample
+from model.nn.detection import DetectionOutput
+from model.nn.gaussianad import build_model, compute_losses
+from model.nn.motion import MotionOutput
+from model.nn.occupancy import NUM_OCC_CHANNELS, occupancy_log_probs
 
 # flag -> the terms it gates
 _GATES = {
@@ -204,7 +204,7 @@ def test_detection_loss_zero_box_error_for_perfect_boxes():
 
 
 def test_motion_winner_takes_all_and_planning_wraps_yaw():
-    from model.detection_loss import BoxMatch
+    from model.losses.detection_loss import BoxMatch
 
     gt_boxes = torch.zeros(1, 7)
     gt_future = torch.stack([torch.arange(1, 7.0), torch.zeros(6)], -1)[None]       # (1, 6, 2)
@@ -223,7 +223,7 @@ def test_motion_winner_takes_all_and_planning_wraps_yaw():
 
 def test_flow_target_is_constant_velocity_of_the_label_voxel():
     from datatools.grid import GridSpec
-    from model.flow_loss import flow_loss_sample
+    from model.losses.flow_loss import flow_loss_sample
 
     grid = GridSpec((-2.0, -2.0, -1.0), (2.0, 2.0, 1.0), (1.0, 1.0, 1.0))
     sem = torch.full(grid.shape, OCC_EMPTY)
@@ -255,7 +255,7 @@ def test_future_representation_term_is_off_by_default_and_runs_when_weighted(run
 
 
 def test_class_weights_from_counts():
-    from model.occupancy_loss import class_weights_from_counts
+    from model.losses.occupancy_loss import class_weights_from_counts
 
     counts = [10] * 16 + [10_000]
     w = class_weights_from_counts(counts)
@@ -269,8 +269,8 @@ def test_class_weights_from_counts():
 
 def test_the_term_table_names_the_output_fields_and_the_weights():
     from model.config import LossConfig
-    from model.losses import LOSS_TERMS, LossOutput
-    from model.train import LOSS_TERMS as LOGGED_TERMS
+    from model.losses.total import LOSS_TERMS, LossOutput
+    from model.train.loop import LOSS_TERMS as LOGGED_TERMS
 
     names = tuple(t.name for t in LOSS_TERMS)
     assert len(set(names)) == len(names)

@@ -7,9 +7,9 @@ import torch
 
 from datatools.classes import OCC_EMPTY
 from model.config import build_config
-from model.gaussianad import build_model, compute_losses
-from model.label_pool import pool_factor, pool_labels
-from model.testing import make_synthetic_batch
+from model.data.synthetic import make_synthetic_batch
+from model.losses.label_pool import pool_factor, pool_labels
+from model.nn.gaussianad import build_model, compute_losses
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 

@@ -1,5 +1,5 @@
 """The planner's velocity base (``model.heads.plan_velocity_base``): a fresh planner started on the
-training mean drives exactly the constant-velocity baseline of :mod:`model.metrics.baselines`, and
+training mean drives exactly the constant-velocity baseline of :mod:`model.eval.metrics.baselines`, and
 the network's output moves the plan from there."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from model.config import build_config
-from model.gaussianad import build_model
-from model.metrics.baselines import constant_velocity_plan
-from model.testing import make_synthetic_batch
+from model.data.synthetic import make_synthetic_batch
+from model.eval.metrics.baselines import constant_velocity_plan
+from model.nn.gaussianad import build_model
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from model.config import build_config
-from model.encoder import project_points
-from model.future import planned_in_true_current, to_planned_frames
-from model.gaussianad import build_model
-from model.temporal import advance_history
-from model.testing import make_synthetic_batch
+from model.data.synthetic import make_synthetic_batch
+from model.nn.encoder import project_points
+from model.nn.future import planned_in_true_current, to_planned_frames
+from model.nn.gaussianad import build_model
+from model.nn.temporal import advance_history
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from model.config import build_config
-from model.gaussianad import build_model
-from model.testing import make_synthetic_batch
+from model.data.synthetic import make_synthetic_batch
+from model.nn.gaussianad import build_model
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 

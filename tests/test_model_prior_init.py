@@ -9,12 +9,12 @@ import torch
 from datatools.classes import OCC_EMPTY
 from datatools.grid import GridSpec
 from model.config import build_config
-from model.evaluate import upsample_labels
-from model.gaussianad import build_model
-from model.gaussians import anchors_from_prior
-from model.metrics.occupancy import occupancy_metrics
-from model.occupancy import occupancy_classes, occupancy_log_probs
-from model.splat import splat_gaussians
+from model.eval.evaluate import upsample_labels
+from model.eval.metrics.occupancy import occupancy_metrics
+from model.nn.gaussianad import build_model
+from model.nn.gaussians import anchors_from_prior
+from model.nn.occupancy import occupancy_classes, occupancy_log_probs
+from model.nn.splat import splat_gaussians
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
@@ -75,7 +75,7 @@ def test_a_fresh_model_started_on_the_prior_draws_it():
 
 
 def test_a_fresh_planner_started_on_a_mean_plan_outputs_it():
-    from model.testing import make_synthetic_batch
+    from model.data.synthetic import make_synthetic_batch
 
     # the mean-plan start proper; with the velocity base (tiny's default) see test_model_plan_velocity.py
     cfg = build_config("tiny", {"model.num_gaussians": "256", "model.heads.plan_velocity_base": "false"})
@@ -95,10 +95,10 @@ def test_a_fresh_planner_started_on_a_mean_plan_outputs_it():
 def test_a_fresh_training_run_starts_on_the_training_splits_priors(tmp_path):
     import train_data
 
-    from model.loader import resolve_data_source
-    from model.metrics.baselines import fit_training_priors
-    from model.train import TrainRun, _init_from_training_labels
-    from model.train_config import TrainConfig
+    from model.data.loader import resolve_data_source
+    from model.eval.metrics.baselines import fit_training_priors
+    from model.train.loop import TrainRun, _init_from_training_labels
+    from model.train.train_config import TrainConfig
     from shards.reader import open_shards
 
     shards = train_data.build_shards(tmp_path / "b", scenes=2, samples=4, flags_of=lambda i: train_data.ALL)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch.nn import functional as F
 
-from model.sparse_voxels import gather_sites, scatter_mean, voxelize_sites
-from model.spconv_compat import ensure_spconv_cpu_backward, spconv
+from model.nn.sparse_voxels import gather_sites, scatter_mean, voxelize_sites
+from model.nn.spconv_compat import ensure_spconv_cpu_backward, spconv
 
 
 def test_subm_conv3d_backward_matches_dense_conv_at_active_sites():
@@ -88,7 +88,7 @@ def test_installed_build_is_what_the_setup_table_says_and_the_cuda_error_names_t
     from spconv.cppconstants import CPU_ONLY_BUILD
 
     from cli.wheels import SPCONV_BUILDS, installed_spconv
-    from model.spconv_compat import cpu_build_on_cuda_error
+    from model.nn.spconv_compat import cpu_build_on_cuda_error
 
     (name,) = installed_spconv()
     build = next(b for b in SPCONV_BUILDS if b.package == name)

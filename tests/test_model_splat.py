@@ -11,10 +11,10 @@ from torch.nn import functional as F
 
 from datatools.classes import OCC_EMPTY
 from datatools.grid import GridSpec
-from model.gaussians import GaussianSet
-from model.occupancy import EMPTY_CHANNEL, occupancy_classes, occupancy_log_probs
-from model.quaternion import quaternion_multiply, yaw_to_quaternion
-from model.splat import _iter_pairs, gaussian_boxes, splat, splat_dense_reference
+from model.nn.gaussians import GaussianSet
+from model.nn.occupancy import EMPTY_CHANNEL, occupancy_classes, occupancy_log_probs
+from model.nn.quaternion import quaternion_multiply, yaw_to_quaternion
+from model.nn.splat import _iter_pairs, gaussian_boxes, splat, splat_dense_reference
 
 GRID = GridSpec((-4.0, -4.0, -2.0), (4.0, 4.0, 2.0), (0.5, 0.5, 0.5))
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from datatools.errors import DataError
-from model.checkpoint import (
+from model.train.checkpoint import (
     capture_rng,
     latest_checkpoint,
     load_checkpoint,

@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 from cli.eval import app as eval_app
 from cli.train import app as train_app
 from datatools.supervision import SUPERVISION_FLAGS
-from model.evaluate import upsample_labels
-from model.metrics.baselines import fit_training_priors
-from model.metrics.occupancy import occupancy_metrics
-from model.train_config import preset_train_config
+from model.eval.evaluate import upsample_labels
+from model.eval.metrics.baselines import fit_training_priors
+from model.eval.metrics.occupancy import occupancy_metrics
+from model.train.train_config import preset_train_config
 from shards.reader import open_shards
 
 runner = CliRunner()

@@ -19,17 +19,17 @@ import train_data
 from torch.nn.modules.module import register_module_forward_pre_hook
 
 from datatools.classes import OCC_EMPTY, OCC_NUM_CLASSES
-from model.checkpoint import load_checkpoint
-from model.class_weights import occupancy_label_counts
 from model.config import build_config
-from model.evaluate import EvalConfig, evaluate
-from model.gaussianad import build_model, compute_losses
-from model.loader import DataSource, StreamConfig, build_loader, resolve_data_source
-from model.occupancy_loss import class_weights_from_counts
-from model.temporal import TemporalFusion
-from model.train import LOSS_TERMS, TrainingDiverged, TrainRun, build_optimizer, stream_config, train
-from model.train_config import TrainConfig, build_train_config
-from model.weights import random_frozen_backbone
+from model.data.loader import DataSource, StreamConfig, build_loader, resolve_data_source
+from model.eval.evaluate import EvalConfig, evaluate
+from model.losses.class_weights import occupancy_label_counts
+from model.losses.occupancy_loss import class_weights_from_counts
+from model.nn.gaussianad import build_model, compute_losses
+from model.nn.temporal import TemporalFusion
+from model.nn.weights import random_frozen_backbone
+from model.train.checkpoint import load_checkpoint
+from model.train.loop import LOSS_TERMS, TrainingDiverged, TrainRun, build_optimizer, stream_config, train
+from model.train.train_config import TrainConfig, build_train_config
 from shards.reader import open_shards
 
 STEPS = 8

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from model.schedule import CosineSchedule, bounded_warmup, lr_factor
-from model.train_config import TrainConfig, build_train_config, preset_train_config, train_config_from_dict
+from model.train.schedule import CosineSchedule, bounded_warmup, lr_factor
+from model.train.train_config import (
+    TrainConfig,
+    build_train_config,
+    preset_train_config,
+    train_config_from_dict,
+)
 
 
 def test_warmup_is_linear_and_cosine_ends_at_the_floor():
@@ -39,7 +44,7 @@ def test_warmup_is_bounded_by_a_fraction_of_the_run():
 
 
 def test_default_train_config_reaches_its_peak_lr_early_in_a_short_run():
-    from model.train import _schedule
+    from model.train.loop import _schedule
 
     cfg = build_train_config({"steps": 60})
     s = _schedule(cfg)

@@ -11,7 +11,7 @@ Three pictures and one composite, each an ``(H, W, 3)`` uint8 RGB array (TensorB
 The error map follows the metric convention (docs/design.md): truth 0 (noise) is ignored, a predicted 0
 counts as empty, truth 255 (occupied, class unknown) counts for geometry only, and voxels outside
 the optional mask are ignored. Captions with the metric numbers come from the caller, which has
-them from :mod:`model.metrics`; nothing here recomputes a metric.
+them from :mod:`model.eval.metrics`; nothing here recomputes a metric.
 """
 
 from __future__ import annotations

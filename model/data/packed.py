@@ -1,0 +1,369 @@
+"""The compact form a batch travels in, from loader worker to device, and its expansion into a Batch.
+
+The training batch contract (:mod:`model.data.batch`) holds ImageNet-normalised float32 images and int64
+label grids: about 100 MB per sample at the paper's input (six 1600 x 896 images) and 40 MB of grids
+on the default 200 x 200 x 16 grid. Producing, copying between processes and pinning that much is
+what would dominate the loader. So the workers build a :class:`PackedBatch` with the same fields in
+their stored form: the decoded JPEGs as uint8 BGR at decode size plus, per image, the pixel map of
+its augmentation; grids as uint8; flow as float16 (the label store's metres per 0.5 s).
+``PackedBatch.to(device, non_blocking=True)`` moves those bytes (pinned first by the DataLoader) and
+expands them *on the device* into the :class:`Batch` the model consumes: the resize / crop / flip
+warp (:func:`model.data.augment.warp_images`), RGB order, normalisation, int64 grids, flow in m/s. On a
+GPU that costs next to nothing; on CPU it is the same work the workers would otherwise have done.
+
+:func:`pack_samples` turns decoded shard samples into a PackedBatch: OpenCV JPEG decode (DCT-reduced
+when the model input is small), the augmentation drawn and its pixel map applied to the intrinsics
+and ``img_from_ego`` (so they describe the images the model will see), neutral values for absent
+label groups (their supervision flags say so), boxes and map elements padded to ``Nmax`` / ``Mmax`` >= 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Optional
+
+import numpy as np
+import torch
+
+from datatools.errors import DataError
+from datatools.grid import DEFAULT_GRID, GridSpec
+from datatools.horizons import FUTURE_STEPS
+from datatools.records import CAMERA_CHANNELS
+from datatools.supervision import SUPERVISION_FLAGS
+from model.data.augment import (
+    ImageAug,
+    centre_image_aug,
+    projection_from,
+    resize_affine,
+    sample_image_aug,
+    warp_images,
+)
+from model.data.batch import Batch, Supervision
+from shards.reader import REDUCE_FLAGS
+from shards.sample import ShardSample
+
+__all__ = ["PackedBatch", "pack_samples", "concat_packed", "choose_reduce", "IMAGENET_MEAN", "IMAGENET_STD",
+           "FLOW_DT"]
+
+IMAGENET_MEAN = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)
+IMAGENET_STD = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
+FLOW_DT = 0.5
+"""The label store's flow is metres per keyframe interval (0.5 s); the batch's is m/s."""
+_HISTORY = 4
+_MAP_POINTS = 20
+_SHARED_MIN_BYTES = 1 << 20
+_PRESHRINK = 1.5  # decoded images wider than this times what the model needs are area-shrunk first
+
+_PACKED_TENSORS = (
+    "images", "image_warp", "img_from_ego", "intrinsics", "ego_from_cam", "ego_from_lidar", "prev_ego_from_ego", "is_first",
+    "occ_semantics",
+    "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego", "gt_boxes", "gt_velocity",
+    "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask", "map_polylines", "map_labels", "map_mask",
+    "ego_future", "ego_future_mask", "ego_history", "ego_history_mask", "ego_velocity",
+    "command")
+
+
+@dataclass(frozen=True)
+class PackedBatch:
+    """A batch in transit. Same fields as :class:`model.data.batch.Batch` except these:
+
+    - ``images`` uint8 ``(B, C, Hd, Wd, 3)``: the decoded JPEGs, BGR, at decode size (zeros for an
+      absent camera); ``image_warp`` float32 ``(B, C, 3, 3)``: decoded pixel -> model pixel map
+      (resize, crop, flip); ``out_size``: the model input ``(H, W)``;
+    - ``occ_semantics`` uint8 ``(B, X, Y, Z)``, ``future_semantics`` uint8 ``(B, F, X, Y, Z)``;
+    - ``flow`` float16 ``(B, X, Y, Z, 3)`` metres per 0.5 s.
+
+    ``intrinsics`` and ``img_from_ego`` already describe the warped model images. Everything else
+    has the Batch's dtype and shape. :meth:`to` gives the Batch.
+    """
+
+    images: torch.Tensor
+    image_warp: torch.Tensor
+    img_from_ego: torch.Tensor
+    intrinsics: torch.Tensor
+    ego_from_cam: torch.Tensor
+    ego_from_lidar: torch.Tensor
+    prev_ego_from_ego: torch.Tensor
+    is_first: torch.Tensor
+    occ_semantics: torch.Tensor
+    mask_camera: torch.Tensor
+    flow: torch.Tensor
+    future_semantics: torch.Tensor
+    future_valid: torch.Tensor
+    future_ego_from_ego: torch.Tensor
+    gt_boxes: torch.Tensor
+    gt_velocity: torch.Tensor
+    gt_labels: torch.Tensor
+    gt_box_mask: torch.Tensor
+    gt_future: torch.Tensor
+    gt_future_mask: torch.Tensor
+    map_polylines: torch.Tensor
+    map_labels: torch.Tensor
+    map_mask: torch.Tensor
+    ego_future: torch.Tensor
+    ego_future_mask: torch.Tensor
+    ego_history: torch.Tensor
+    ego_history_mask: torch.Tensor
+    ego_velocity: torch.Tensor
+    command: torch.Tensor
+    supervision: Supervision
+    tokens: list[str]
+    scenes: list[str]
+    prev_tokens: list[str]
+    out_size: tuple[int, int]
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.images.shape[0])
+
+    def pin_memory(self) -> PackedBatch:
+        """A copy in pinned host memory (the DataLoader's pin thread calls this)."""
+        return PackedBatch(**{n: getattr(self, n).pin_memory() for n in _PACKED_TENSORS},
+                           supervision=self.supervision.pin_memory(), tokens=list(self.tokens),
+                           scenes=list(self.scenes), prev_tokens=list(self.prev_tokens), out_size=self.out_size)
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
+        """Move to ``device`` and expand there into the :class:`Batch` the model takes."""
+        moved = {n: getattr(self, n).to(device, non_blocking=non_blocking) for n in _PACKED_TENSORS}
+        b, c, hd, wd, _ = moved["images"].shape
+        bgr = moved.pop("images").reshape(b * c, hd, wd, 3).permute(0, 3, 1, 2).float()
+        warped = warp_images(bgr[:, [2, 1, 0]], moved.pop("image_warp").reshape(b * c, 3, 3), self.out_size)
+        mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=warped.device).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=warped.device).view(1, 3, 1, 1)
+        images = ((warped - mean) / std).reshape(b, c, 3, *self.out_size)
+        moved.update(images=images, occ_semantics=moved["occ_semantics"].long(),
+                     future_semantics=moved["future_semantics"].long(), flow=moved["flow"].float() / FLOW_DT)
+        return Batch(**moved, supervision=self.supervision.to(device, non_blocking), tokens=list(self.tokens),
+                     scenes=list(self.scenes), prev_tokens=list(self.prev_tokens))
+
+
+def choose_reduce(in_width: int, out_width: int, max_scale: float) -> int:
+    """Largest JPEG DCT reduction (1, 2, 4, 8) that still leaves at least the pixels the resize needs.
+
+    Args:
+        in_width: stored JPEG width, pixels.
+        out_width: model input width, pixels.
+        max_scale: the largest augmentation factor relative to fitting the width.
+    """
+    need = out_width * max_scale
+    return max(r for r in REDUCE_FLAGS if r == 1 or in_width / r >= need)
+
+
+_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16, np.dtype(bool): torch.bool,
+                 np.dtype(np.float32): torch.float32, np.dtype(np.int64): torch.int64}
+
+
+def _alloc(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """An uninitialised array (every element is written by the caller). Inside a DataLoader worker
+    the large ones live in shared memory from the start, so the transfer to the training process
+    does not copy them again."""
+    from torch.utils.data import get_worker_info
+
+    dtype = np.dtype(dtype)
+    if get_worker_info() is None or int(np.prod(shape)) * dtype.itemsize < _SHARED_MIN_BYTES:
+        return np.empty(shape, dtype)
+    return torch.empty(shape, dtype=_TORCH_DTYPES[dtype]).share_memory_().numpy()
+
+
+def _fill(dst: np.ndarray, src: Optional[np.ndarray]) -> None:
+    """Copy the leading part of ``src`` that fits into ``dst`` (the rest keeps its neutral value)."""
+    if src is None:
+        return
+    n = min(len(src), len(dst))
+    dst[:n] = src[:n]
+
+
+def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
+                 rngs: Optional[Sequence[np.random.Generator]], aug_scale: tuple[float, float] = (1.0, 1.0),
+                 aug_flip: float = 0.0, sequential: bool = True, grid: GridSpec = DEFAULT_GRID) -> PackedBatch:
+    """Decode, augment and pack shard samples.
+
+    Args:
+        samples: from :func:`shards.reader.decode_sample` (JPEGs not decoded yet).
+        image_size: ``(H, W)`` model input, pixels.
+        rngs: one augmentation generator per sample; None applies the deterministic evaluation
+            transform (fit the width, keep the bottom, no flip).
+        aug_scale, aug_flip: see :func:`model.data.augment.sample_image_aug`.
+        sequential: keep each sample's ``is_first`` (scene order); False sets it for all (no temporal context).
+        grid: the label grid (shapes of absent label groups).
+    Raises:
+        DataError: a sample without any camera, or an undecodable JPEG (naming shard and sample).
+    """
+    b, c = len(samples), len(CAMERA_CHANNELS)
+    shape = grid.shape
+    decoded = [_decode(s, image_size, rngs[i] if rngs is not None else None, aug_scale, aug_flip)
+               for i, s in enumerate(samples)]
+    hd = max(d.size[0] for d in decoded)
+    wd = max(d.size[1] for d in decoded)
+    nmax = max([1, *(len(s.agents.det_label) for s in samples if s.agents is not None)])
+    mmax = max([1, *(len(s.map.labels) for s in samples if s.map is not None)])
+    a = {
+        "images": _alloc((b, c, hd, wd, 3), np.uint8),
+        "image_warp": np.tile(np.eye(3, dtype=np.float32), (b, c, 1, 1)),
+        "img_from_ego": np.zeros((b, c, 4, 4), np.float32), "intrinsics": np.zeros((b, c, 3, 3), np.float32),
+        "ego_from_cam": np.zeros((b, c, 4, 4), np.float32), "prev_ego_from_ego": np.zeros((b, 4, 4), np.float32),
+        "ego_from_lidar": np.zeros((b, 4, 4), np.float32),
+        "is_first": np.ones(b, bool),
+        "occ_semantics": _alloc((b, *shape), np.uint8), "mask_camera": _alloc((b, *shape), bool),
+        "flow": _alloc((b, *shape, 3), np.float16),
+        "future_semantics": _alloc((b, FUTURE_STEPS, *shape), np.uint8),
+        "future_valid": np.zeros((b, FUTURE_STEPS), bool),
+        "future_ego_from_ego": np.tile(np.eye(4, dtype=np.float32), (b, FUTURE_STEPS, 1, 1)),
+        "gt_boxes": np.zeros((b, nmax, 7), np.float32), "gt_velocity": np.zeros((b, nmax, 2), np.float32),
+        "gt_labels": np.full((b, nmax), -1, np.int64), "gt_future": np.zeros((b, nmax, FUTURE_STEPS, 2), np.float32),
+        "gt_future_mask": np.zeros((b, nmax, FUTURE_STEPS), bool),
+        "map_polylines": np.zeros((b, mmax, _MAP_POINTS, 2), np.float32), "map_labels": np.full((b, mmax), -1, np.int64),
+        "ego_future": np.zeros((b, FUTURE_STEPS, 3), np.float32), "ego_future_mask": np.zeros((b, FUTURE_STEPS), bool),
+        "ego_history": np.zeros((b, _HISTORY, 3), np.float32), "ego_history_mask": np.zeros((b, _HISTORY), bool),
+        "ego_velocity": np.zeros((b, 2), np.float32), "command": np.full(b, 2, np.int64),
+    }
+    flags = np.zeros((b, len(SUPERVISION_FLAGS)), bool)
+    for i, s in enumerate(samples):
+        d = decoded[i]
+        for k, img in enumerate(d.pixels):
+            if img is None or img.shape[:2] != (hd, wd):
+                a["images"][i, k] = 0  # absent camera, or padding around a smaller image
+            if img is not None:
+                a["images"][i, k, :img.shape[0], :img.shape[1]] = img
+        a["image_warp"][i], a["intrinsics"][i], a["img_from_ego"][i] = d.warp, d.intrinsics, d.img_from_ego
+        calib = s.calib
+        a["ego_from_cam"][i] = calib.ego_from_cam
+        a["prev_ego_from_ego"][i] = calib.prev_ego_from_ego
+        a["ego_from_lidar"][i] = calib.ego_from_lidar
+        a["is_first"][i] = bool(s.meta.is_first) if sequential else True
+        occ = s.occupancy
+        a["occ_semantics"][i] = occ.semantics if occ is not None else 0
+        a["mask_camera"][i] = occ.mask_camera if occ is not None and occ.mask_camera is not None else True
+        a["flow"][i] = occ.flow if occ is not None and occ.flow is not None else 0
+        fut = s.future
+        a["future_semantics"][i] = 0
+        if fut is not None:
+            _fill(a["future_valid"][i], fut.future_valid.astype(bool))
+            _fill(a["future_ego_from_ego"][i], fut.future_ego_from_ego)
+            _fill(a["future_semantics"][i], fut.future_semantics)
+        ag = s.agents
+        if ag is not None:
+            n = len(ag.det_label)
+            a["gt_boxes"][i, :n] = ag.boxes
+            a["gt_velocity"][i, :n] = np.nan_to_num(ag.velocity)  # unknown velocity -> 0 (the batch has no mask)
+            a["gt_labels"][i, :n] = ag.det_label
+            t = min(ag.future.shape[1], FUTURE_STEPS)
+            a["gt_future"][i, :n, :t] = ag.future[:, :t]
+            a["gt_future_mask"][i, :n, :t] = ag.future_valid[:, :t].astype(bool)
+        mp = s.map
+        if mp is not None:
+            m = len(mp.labels)
+            a["map_polylines"][i, :m] = mp.polylines
+            a["map_labels"][i, :m] = mp.labels
+        ego = s.ego
+        if ego is not None:
+            _fill(a["ego_future"][i], ego.ego_future)
+            _fill(a["ego_future_mask"][i], ego.ego_future_valid.astype(bool))
+            _fill(a["ego_history"][i], ego.ego_history)
+            _fill(a["ego_history_mask"][i], ego.ego_history_valid.astype(bool))
+            a["ego_velocity"][i] = np.nan_to_num(np.asarray(ego.ego_velocity, np.float32)[:2])
+            a["command"][i] = int(ego.command)
+        flags[i] = s.supervision.as_tuple()
+    t = {k: torch.from_numpy(v) for k, v in a.items()}
+    return PackedBatch(**t, gt_box_mask=t["gt_labels"] >= 0, map_mask=t["map_labels"] >= 0,
+                       supervision=Supervision(**{n: torch.from_numpy(flags[:, j].copy())
+                                                  for j, n in enumerate(SUPERVISION_FLAGS)}),
+                       tokens=[s.meta.token for s in samples], scenes=[s.meta.scene for s in samples],
+                       prev_tokens=[s.meta.prev if sequential and not s.meta.is_first else "" for s in samples],
+                       out_size=(int(image_size[0]), int(image_size[1])))
+
+
+@dataclass(frozen=True)
+class _Decoded:
+    """One sample's cameras after decoding: per camera the ``(Hd, Wd, 3)`` uint8 BGR image (None when
+    absent), the decoded -> model pixel map, the model intrinsics and ``img_from_ego`` (float32)."""
+
+    pixels: list
+    size: tuple[int, int]
+    warp: np.ndarray
+    intrinsics: np.ndarray
+    img_from_ego: np.ndarray
+
+
+def _decode(sample: ShardSample, image_size: tuple[int, int], rng: Optional[np.random.Generator],
+            aug_scale: tuple[float, float], aug_flip: float) -> _Decoded:
+    import cv2
+
+    out_h, out_w = image_size
+    calib = sample.calib
+    c = len(CAMERA_CHANNELS)
+    present = [k for k in range(c) if calib.camera_present[k]]
+    fail = {"path": sample.meta.url or None, "sample": sample.meta.token}
+    if not present:
+        raise DataError("sample has no camera image", kind="missing_image", **fail)
+    max_scale = aug_scale[1] if rng is not None else 1.0
+    reduce = choose_reduce(int(calib.image_size[present[0], 0]), out_w, max_scale)
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
+    images: list[Optional[np.ndarray]] = [None] * c
+    for k in present:
+        img = cv2.imdecode(np.frombuffer(sample.jpeg[k], np.uint8), flag)
+        if img is None:
+            raise DataError(f"{CAMERA_CHANNELS[k]} JPEG cannot be decoded", kind="corrupt_image", **fail)
+        # A strong downscale would alias under bilinear warping: shrink by area averaging first, to a
+        # fixed size, so that the remaining random scale stays near 1.
+        target = int(np.ceil(out_w * max_scale))
+        if img.shape[1] > _PRESHRINK * target:
+            img = cv2.resize(img, (target, max(int(round(img.shape[0] * target / img.shape[1])), 1)),
+                             interpolation=cv2.INTER_AREA)
+        images[k] = img
+    shapes = {images[k].shape for k in present}
+    if len(shapes) > 1:
+        raise DataError(f"cameras decode to different sizes {sorted(shapes)}", kind="corrupt_image", **fail)
+    dh, dw, _ = shapes.pop()
+    warp = np.tile(np.eye(3), (c, 1, 1))
+    intrinsics = np.zeros((c, 3, 3))
+    img_from_ego = np.zeros((c, 4, 4))
+    for k in present:
+        stored = (int(calib.image_size[k, 0]), int(calib.image_size[k, 1]))
+        # Stored pixels -> decoded pixels, in the pixel-centre convention of model.data.augment.
+        to_decoded = resize_affine(dw / stored[0], dh / stored[1])
+        aug: ImageAug = (sample_image_aug(rng, (dw, dh), (out_w, out_h), aug_scale, aug_flip)
+                         if rng is not None else centre_image_aug((dw, dh), (out_w, out_h)))
+        warp[k] = aug.affine((dw, dh))
+        intrinsics[k] = warp[k] @ to_decoded @ calib.intrinsics[k]
+        img_from_ego[k] = projection_from(intrinsics[k], calib.ego_from_cam[k])
+    return _Decoded(images, (dh, dw), warp.astype(np.float32), intrinsics.astype(np.float32),
+                    img_from_ego.astype(np.float32))
+
+
+def concat_packed(parts: Sequence[PackedBatch]) -> PackedBatch:
+    """Join packed batches along the batch axis (boxes and map elements re-padded to the longest)."""
+    if len(parts) == 1:
+        return parts[0]
+    nmax = max(p.gt_boxes.shape[1] for p in parts)
+    mmax = max(p.map_polylines.shape[1] for p in parts)
+
+    def pad(t: torch.Tensor, n: int, value) -> torch.Tensor:
+        if t.shape[1] == n:
+            return t
+        extra = torch.full((t.shape[0], n - t.shape[1], *t.shape[2:]), value, dtype=t.dtype)
+        return torch.cat([t, extra], dim=1)
+
+    padded = {"gt_boxes": (nmax, 0), "gt_velocity": (nmax, 0), "gt_labels": (nmax, -1), "gt_box_mask": (nmax, False),
+              "gt_future": (nmax, 0), "gt_future_mask": (nmax, False), "map_polylines": (mmax, 0),
+              "map_labels": (mmax, -1), "map_mask": (mmax, False)}
+    out = {}
+    for f in fields(PackedBatch):
+        name = f.name
+        if name in ("supervision", "tokens", "scenes", "prev_tokens", "out_size"):
+            continue
+        ts = [getattr(p, name) for p in parts]
+        if name == "images":
+            hd, wd = max(t.shape[2] for t in ts), max(t.shape[3] for t in ts)
+            ts = [t if t.shape[2:4] == (hd, wd) else torch.nn.functional.pad(t, (0, 0, 0, wd - t.shape[3], 0, hd - t.shape[2]))
+                  for t in ts]
+        if name in padded:
+            n, value = padded[name]
+            ts = [pad(t, n, value) for t in ts]
+        out[name] = torch.cat(ts, dim=0)
+    sup = Supervision(**{n: torch.cat([getattr(p.supervision, n) for p in parts]) for n in SUPERVISION_FLAGS})
+    return PackedBatch(**out, supervision=sup, tokens=[t for p in parts for t in p.tokens],
+                       prev_tokens=[t for p in parts for t in p.prev_tokens],
+                       scenes=[s for p in parts for s in p.scenes], out_size=parts[0].out_size)
