@@ -12,39 +12,23 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from datatools.geometry import transform_points
 from datatools.horizons import FUTURE_STEPS
+from datatools.label_groups import Agents
 from datatools.records import Annotations
 
 __all__ = ["AgentLabels", "agent_labels"]
 
 
-@dataclass(frozen=True)
-class AgentLabels:
-    """The ``agents.npz`` group of one keyframe; arrays as in the label store (N boxes, T steps)."""
-
-    boxes: np.ndarray
-    velocity: np.ndarray
-    det_label: np.ndarray
-    occ_label: np.ndarray
-    instance: np.ndarray
-    num_lidar_pts: np.ndarray
-    visibility: np.ndarray
-    future: np.ndarray
-    future_valid: np.ndarray
+class AgentLabels(Agents):
+    """The ``agents.npz`` group of one keyframe (:class:`datatools.label_groups.Agents`; N boxes, T steps)."""
 
     def __len__(self) -> int:
         return len(self.boxes)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {"boxes": self.boxes, "velocity": self.velocity, "det_label": self.det_label,
-                "occ_label": self.occ_label, "instance": self.instance, "num_lidar_pts": self.num_lidar_pts,
-                "visibility": self.visibility, "future": self.future, "future_valid": self.future_valid}
 
 
 def agent_labels(annotations: Sequence[Annotations], index: int, ego_from_global: np.ndarray,

@@ -39,6 +39,7 @@ from datatools.errors import DataError
 from datatools.geometry import transform_points
 from datatools.grid import GridSpec
 from datatools.horizons import FUTURE_STEPS
+from datatools.label_groups import LABEL_GROUPS, Agents, EgoMotion, FutureOccupancy, MapElements, Occupancy
 from datatools.nuscenes_source import NuScenesSource
 from datatools.records import Keyframe
 from datatools.supervision import SUPERVISION_FLAGS
@@ -65,7 +66,7 @@ OCCUPANCY_FLAGS: tuple[str, ...] = ("occupancy", "occupancy_semantics")
 
 EXTRA_FLAGS: tuple[str, ...] = tuple(f for f in SUPERVISION_FLAGS if f not in OCCUPANCY_FLAGS)
 
-EXTRA_FILES: tuple[str, ...] = ("future", "trajectory", "agents", "map")
+EXTRA_FILES: tuple[str, ...] = tuple(g.stem for g in LABEL_GROUPS if g is not Occupancy.GROUP)
 """Stems of the files this module may add beside ``labels.npz`` (``<stem>.npz``)."""
 
 
@@ -271,7 +272,7 @@ class SceneExtras:
         t = time.perf_counter()
         fut = future_labels(self.keyframes, index, self.semantics, self.grid, FUTURE_STEPS)
         if fut.valid.any():
-            files["future"] = fut.arrays()
+            files[FutureOccupancy.GROUP.stem] = fut.arrays()
             put("future_occupancy", True)
         else:
             put("future_occupancy", False, "last keyframe of the scene" if last else
@@ -280,7 +281,7 @@ class SceneExtras:
 
         t = time.perf_counter()
         traj = ego_trajectory(self.keyframes, index, self._scan_times, self._scan_poses, self._can_bus)
-        files["trajectory"] = traj.arrays()
+        files[EgoMotion.GROUP.stem] = traj.arrays()
         put("planning", bool(traj.future_valid.any()), "last keyframe of the scene: no future waypoint")
         times["trajectory"] = time.perf_counter() - t
 
@@ -289,7 +290,7 @@ class SceneExtras:
             put("detection", False, "the scene has no annotations (unannotated split)")
             put("motion", False, "the scene has no annotations (unannotated split)")
         else:
-            files["agents"] = agent_labels(self.annotations, index, kf.ego_from_global).arrays()
+            files[Agents.GROUP.stem] = agent_labels(self.annotations, index, kf.ego_from_global).arrays()
             put("detection", True)
             put("motion", not last, "last keyframe of the scene: no future")
         times["agents"] = time.perf_counter() - t
@@ -298,7 +299,7 @@ class SceneExtras:
         if self.map is None:
             put("map", False, self.map_reason)
         else:
-            files["map"] = vector_map(self.map, kf.global_from_ego, self.config.vector_map).arrays()
+            files[MapElements.GROUP.stem] = vector_map(self.map, kf.global_from_ego, self.config.vector_map).arrays()
             put("map", True)
         times["map"] = time.perf_counter() - t
 

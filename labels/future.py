@@ -25,6 +25,7 @@ from datatools.classes import OCC_EMPTY, OCC_NOISE
 from datatools.geometry import invert_transform
 from datatools.grid import GridSpec
 from datatools.horizons import FUTURE_STEPS
+from datatools.label_groups import FutureOccupancy
 from datatools.records import Keyframe
 
 __all__ = ["FutureLabels", "resample_semantics", "future_labels"]
@@ -50,8 +51,8 @@ class FutureLabels:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The ``future.npz`` arrays, named as in the label store."""
-        return {"future_tokens": self.tokens, "future_valid": self.valid,
-                "future_ego_from_ego": self.ego_from_future, "future_semantics": self.semantics}
+        return FutureOccupancy(future_tokens=self.tokens, future_valid=self.valid,
+                               future_ego_from_ego=self.ego_from_future, future_semantics=self.semantics).arrays()
 
 
 def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, grid: GridSpec) -> np.ndarray:

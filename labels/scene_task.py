@@ -39,6 +39,7 @@ from datatools.classes import OCC_EMPTY
 from datatools.errors import DataError
 from datatools.geometry import invert_transform
 from datatools.grid import SURROUNDOCC_GRID
+from datatools.label_groups import Occupancy
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
 from labels.aggregate import aggregate_scene, static_rays
@@ -61,7 +62,7 @@ __all__ = ["SceneTask", "SampleResult", "SceneTiming", "SceneResult", "run_scene
            "failed_result", "register_source", "SCENE_RECORD", "LABELS_FILE", "EXPORTS"]
 
 SCENE_RECORD = "scene.json"
-LABELS_FILE = "labels.npz"
+LABELS_FILE = Occupancy.GROUP.file
 EXPORTS: tuple[str, ...] = (EXPORT_NAME,)
 
 _SOURCES: dict = {}
@@ -367,7 +368,7 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         if missing:
             raise RuntimeError(f"supervision flags not set for sample {kf.token}: {missing}")
         sample_dir = scene_dir / kf.token
-        write_npz_atomic(sample_dir / LABELS_FILE, {"semantics": semantics, **extras.label_arrays})
+        write_npz_atomic(sample_dir / LABELS_FILE, Occupancy(semantics=semantics, **extras.label_arrays).arrays())
         for stem, arrays in extras.files.items():
             write_npz_atomic(sample_dir / f"{stem}.npz", arrays)
         for stem in EXTRA_FILES:  # a group not built this time leaves no file from an earlier run

@@ -9,6 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from datatools.errors import DataError
+from datatools.label_groups import Occupancy
 from labels.quality import QualityCounts, QualityScore, count_labels
 
 __all__ = ["StoreScore", "score_store"]
@@ -47,9 +48,9 @@ def score_store(labels: Path | str, truth: Path | str, progress: bool = True) ->
         DataError: no labelled keyframe at all, or a truth grid of another shape (names the file).
     """
     labels, truth = Path(labels), Path(truth)
-    files = sorted(labels.glob("*/*/labels.npz"))
+    files = sorted(labels.glob(f"*/*/{Occupancy.GROUP.file}"))
     if not files:
-        raise DataError("no labels.npz found in the label store", labels, kind="empty_label_store")
+        raise DataError(f"no {Occupancy.GROUP.file} found in the label store", labels, kind="empty_label_store")
     total = QualityCounts.zero()
     missing: list[str] = []
     scored = 0

@@ -32,9 +32,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from datatools import label_groups
 from datatools.errors import DataError
 from datatools.geometry import matrix_to_yaw
-from datatools.horizons import FUTURE_STEPS
+from datatools.horizons import FUTURE_STEPS, HISTORY_STEPS
 from datatools.records import Keyframe
 
 __all__ = ["EgoTrajectory", "ego_waypoints", "driving_command", "ego_motion_from_poses", "ego_motion_from_can_bus",
@@ -42,7 +43,7 @@ __all__ = ["EgoTrajectory", "ego_waypoints", "driving_command", "ego_motion_from
            "HISTORY_WAYPOINTS", "EgoMotion"]
 
 COMMAND_RIGHT, COMMAND_LEFT, COMMAND_STRAIGHT = 0, 1, 2
-HISTORY_WAYPOINTS = 4
+HISTORY_WAYPOINTS = HISTORY_STEPS
 _COMMAND_THRESHOLD = 2.0  # metres of lateral displacement at 3 s
 _POSE_WINDOWS = (0.3, 1.25)  # seconds either side of the keyframe for the quadratic fit
 _MIN_POSES_SHORT = 5  # poses the short window needs (20 Hz sweeps give 13)
@@ -84,11 +85,12 @@ class EgoTrajectory:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The ``trajectory.npz`` arrays, named as in the label store."""
-        return {"ego_future": self.future.astype(np.float32), "ego_future_valid": self.future_valid,
-                "ego_history": self.history.astype(np.float32), "ego_history_valid": self.history_valid,
-                "ego_velocity": self.motion.velocity.astype(np.float32),
-                "ego_acceleration": self.motion.acceleration.astype(np.float32),
-                "command": np.asarray(self.command, np.int64)}
+        return label_groups.EgoMotion(
+            ego_future=self.future.astype(np.float32), ego_future_valid=self.future_valid,
+            ego_history=self.history.astype(np.float32), ego_history_valid=self.history_valid,
+            ego_velocity=self.motion.velocity.astype(np.float32),
+            ego_acceleration=self.motion.acceleration.astype(np.float32),
+            command=np.asarray(self.command, np.int64)).arrays()
 
 
 def ego_waypoints(keyframes: Sequence[Keyframe], index: int, offsets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:

@@ -29,6 +29,7 @@ from shapely.ops import linemerge, unary_union
 
 from datatools.classes import MAP_CLASSES
 from datatools.geometry import matrix_to_yaw
+from datatools.label_groups import MapElements
 
 __all__ = ["VectorMapConfig", "VectorMap", "MapIndex", "vector_map", "resample_polyline"]
 
@@ -52,20 +53,13 @@ class VectorMapConfig:
     min_length: float = 1e-3
 
 
-@dataclass(frozen=True)
-class VectorMap:
-    """The ``map.npz`` group of one keyframe.
+class VectorMap(MapElements):
+    """The ``map.npz`` group of one keyframe (:class:`datatools.label_groups.MapElements`).
 
     Attributes:
         polylines: ``(M, K, 2)`` float32 metres, keyframe ego frame.
         labels: ``(M,)`` int64 index into :data:`datatools.classes.MAP_CLASSES`.
     """
-
-    polylines: np.ndarray
-    labels: np.ndarray
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {"polylines": self.polylines, "labels": self.labels}
 
     def counts(self) -> dict[str, int]:
         """Polylines per map class."""

@@ -9,7 +9,8 @@ The layout is the label store's published contract (docs/labels.md "Output")::
     L/<scene_name>/<sample_token>/agents.npz      boxes and futures     -> agents.npz
     L/<scene_name>/<sample_token>/map.npz         vector map            -> map.npz
 
-Any file may be missing for any sample; the flags say what the build produced. ``shards`` reads
+The file names, member names and arrays come from one table, :mod:`datatools.label_groups`. Any
+file may be missing for any sample; the flags say what the build produced. ``shards`` reads
 the files, never the ``labels`` package (the dependency runs ``cli -> shards -> datatools``).
 """
 
@@ -22,15 +23,14 @@ from typing import Any, Optional
 
 from datatools.errors import DataError
 from datatools.grid import GridSpec
+from datatools.label_groups import LABEL_GROUPS
 from datatools.supervision import SUPERVISION_FLAGS
-from shards.schema import MEMBERS
 
 __all__ = ["LabelStore", "open_label_store", "LABEL_FILES"]
 
 _FORMAT = "gaussianad-labels"
 
-LABEL_FILES: tuple[tuple[str, str], ...] = tuple(
-    (m.name, m.source) for m in MEMBERS if m.kind == "npz" and m.source.endswith(".npz"))
+LABEL_FILES: tuple[tuple[str, str], ...] = tuple((g.member, g.file) for g in LABEL_GROUPS)
 """``(shard member, label-store file name)`` pairs, in member order."""
 
 

@@ -1,7 +1,8 @@
 """The typed, numpy-side form of one shard sample (what :func:`shards.reader.decode_sample` returns).
 
 Each label group is its own frozen dataclass whose field names are the array names of its
-``.npz`` member (see :mod:`shards.schema`), and is None on a sample that lacks the member. Arrays
+``.npz`` member (see :mod:`shards.schema`), and is None on a sample that lacks the member; the
+label groups are the label store's own (:mod:`datatools.label_groups`), re-exported here. Arrays
 keep the dtypes they are stored with and are read-only views of the inflated bytes (the trainer's
 collate casts, and so copies, them for the model; copy before writing into one).
 """
@@ -13,6 +14,7 @@ from typing import Optional
 
 import numpy as np
 
+from datatools.label_groups import Agents, EgoMotion, FutureOccupancy, MapElements, Occupancy
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 
@@ -95,64 +97,8 @@ class Calibration:
     prev_ego_from_ego: np.ndarray
 
 
-@dataclass(frozen=True)
-class Occupancy:
-    """``occ.npz``: current occupancy in the keyframe's ego frame, grid ``[x, y, z]``; masks / flow may be absent."""
-
-    semantics: np.ndarray
-    mask_lidar: Optional[np.ndarray] = None
-    mask_camera: Optional[np.ndarray] = None
-    flow: Optional[np.ndarray] = None
-
-
-@dataclass(frozen=True)
-class FutureOccupancy:
-    """``future.npz``: future keyframes' occupancy resampled into the current ego frame."""
-
-    future_tokens: np.ndarray
-    future_valid: np.ndarray
-    future_ego_from_ego: np.ndarray
-    future_semantics: np.ndarray
-
-
-@dataclass(frozen=True)
-class EgoMotion:
-    """``ego.npz``: ego waypoints (current ego frame), velocity, acceleration and driving command."""
-
-    ego_future: np.ndarray
-    ego_future_valid: np.ndarray
-    ego_history: np.ndarray
-    ego_history_valid: np.ndarray
-    ego_velocity: np.ndarray
-    ego_acceleration: np.ndarray
-    command: np.ndarray
-
-
-@dataclass(frozen=True)
-class Agents:
-    """``agents.npz``: boxes in the keyframe's ego frame with classes, identities and future centres."""
-
-    boxes: np.ndarray
-    velocity: np.ndarray
-    det_label: np.ndarray
-    occ_label: np.ndarray
-    instance: np.ndarray
-    num_lidar_pts: np.ndarray
-    visibility: np.ndarray
-    future: np.ndarray
-    future_valid: np.ndarray
-
-
-@dataclass(frozen=True)
-class MapElements:
-    """``map.npz``: vector map polylines in the keyframe's ego frame and their MAP_CLASSES labels."""
-
-    polylines: np.ndarray
-    labels: np.ndarray
-
-
-GROUP_TYPES: dict[str, type] = {"calib.npz": Calibration, "occ.npz": Occupancy, "future.npz": FutureOccupancy,
-                                "ego.npz": EgoMotion, "agents.npz": Agents, "map.npz": MapElements}
+GROUP_TYPES: dict[str, type] = {"calib.npz": Calibration, **{
+    cls.GROUP.member: cls for cls in (Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements)}}
 """The dataclass of each ``.npz`` member (field names = array names)."""
 
 

@@ -25,6 +25,7 @@ from typing import Optional, Union
 import numpy as np
 
 from datatools.grid import GridSpec
+from datatools.label_groups import Agents, EgoMotion, FutureOccupancy, LabelGroup, MapElements, Occupancy
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 
@@ -125,6 +126,16 @@ CAMERA_MEMBERS: tuple[str, ...] = tuple(camera_member(c) for c in CAMERA_CHANNEL
 
 _GRID = ("X", "Y", "Z")
 
+
+def _label_member(group: LabelGroup, meaning: str, docs: dict[str, tuple[str, str]]) -> MemberSpec:
+    """The member of a label group: names, dtypes, shapes and file from the label-store contract
+    (:mod:`datatools.label_groups`), ``docs`` adds each array's ``(frame, meaning)``."""
+    if tuple(docs) != group.names:
+        raise ImportError(f"shards.schema documents {tuple(docs)} for {group.member}, the label store has "
+                          f"{group.names}")
+    return MemberSpec(group.member, "npz", False, group.file, meaning, tuple(
+        ArraySpec(a.name, a.dtype, a.shape, *docs[a.name], a.required) for a in group.arrays))
+
 _CALIB = MemberSpec("calib.npz", "npz", True, "dataroot tables", "calibration and poses", (
     ArraySpec("intrinsics", "float64", ("C", 3, 3), "pixels, of the stored JPEG",
               "pinhole matrix per camera; zeros for a camera the sample lacks"),
@@ -145,52 +156,47 @@ _CALIB = MemberSpec("calib.npz", "npz", True, "dataroot tables", "calibration an
               "identity at the first keyframe of a scene"),
 ))
 
-_OCC = MemberSpec("occ.npz", "npz", False, "labels.npz", "current occupancy, keyframe ego frame, grid [x, y, z]", (
-    ArraySpec("semantics", "uint8", _GRID, "class id",
-              "0 noise/ignore, 1..16 classes, 17 empty, 255 occupied with unknown class"),
-    ArraySpec("mask_lidar", "uint8", _GRID, "0/1", "voxel observed by a LiDAR ray (Occ3D style)", False),
-    ArraySpec("mask_camera", "uint8", _GRID, "0/1", "voxel visible from some camera", False),
-    ArraySpec("flow", "float16", (*_GRID, 3), "metres per 0.5 s, ego frame",
-              "motion of the object the voxel belongs to; 0 for static voxels", False),
-))
+_OCC = _label_member(Occupancy.GROUP, "current occupancy, keyframe ego frame, grid [x, y, z]", {
+    "semantics": ("class id", "0 noise/ignore, 1..16 classes, 17 empty, 255 occupied with unknown class"),
+    "mask_lidar": ("0/1", "voxel observed by a LiDAR ray (Occ3D style)"),
+    "mask_camera": ("0/1", "voxel visible from some camera"),
+    "flow": ("metres per 0.5 s, ego frame", "motion of the object the voxel belongs to; 0 for static voxels"),
+})
 
-_FUTURE = MemberSpec("future.npz", "npz", False, "future.npz", "future occupancy T+1..T+F", (
-    ArraySpec("future_tokens", "str", ("F",), "sample token", "future keyframe's token, '' when invalid"),
-    ArraySpec("future_valid", "uint8", ("F",), "0/1", "1 where the future keyframe exists"),
-    ArraySpec("future_ego_from_ego", "float64", ("F", 4, 4), "ego_{t+k} -> ego_t, metres",
-              "relative pose of each future keyframe"),
-    ArraySpec("future_semantics", "uint8", ("F", *_GRID), "class id",
-              "future occupancy resampled into the current ego frame (ids as in occ.npz)"),
-))
+_FUTURE = _label_member(FutureOccupancy.GROUP, "future occupancy T+1..T+F", {
+    "future_tokens": ("sample token", "future keyframe's token, '' when invalid"),
+    "future_valid": ("0/1", "1 where the future keyframe exists"),
+    "future_ego_from_ego": ("ego_{t+k} -> ego_t, metres", "relative pose of each future keyframe"),
+    "future_semantics": ("class id", "future occupancy resampled into the current ego frame (ids as in occ.npz)"),
+})
 
-_EGO = MemberSpec("ego.npz", "npz", False, "trajectory.npz", "ego motion and command", (
-    ArraySpec("ego_future", "float32", ("T", 3), "[x m, y m, yaw rad], current ego frame",
-              "future waypoints (0.5 s apart) of the LIDAR_TOP origin"),
-    ArraySpec("ego_future_valid", "uint8", ("T",), "0/1", "waypoint exists"),
-    ArraySpec("ego_history", "float32", ("P", 3), "[x m, y m, yaw rad], current ego frame", "past waypoints"),
-    ArraySpec("ego_history_valid", "uint8", ("P",), "0/1", "past waypoint exists"),
-    ArraySpec("ego_velocity", "float32", (3,), "m/s, ego frame", "ego velocity"),
-    ArraySpec("ego_acceleration", "float32", (3,), "m/s^2, ego frame", "ego acceleration"),
-    ArraySpec("command", "int64", (), "0 right, 1 left, 2 straight", "driving command (±2 m rule at 3 s)"),
-))
+_EGO = _label_member(EgoMotion.GROUP, "ego motion and command", {
+    "ego_future": ("[x m, y m, yaw rad], current ego frame", "future waypoints (0.5 s apart) of the LIDAR_TOP origin"),
+    "ego_future_valid": ("0/1", "waypoint exists"),
+    "ego_history": ("[x m, y m, yaw rad], current ego frame", "past waypoints"),
+    "ego_history_valid": ("0/1", "past waypoint exists"),
+    "ego_velocity": ("m/s, ego frame", "ego velocity"),
+    "ego_acceleration": ("m/s^2, ego frame", "ego acceleration"),
+    "command": ("0 right, 1 left, 2 straight", "driving command (±2 m rule at 3 s)"),
+})
 
-_AGENTS = MemberSpec("agents.npz", "npz", False, "agents.npz", "3D boxes and their futures, keyframe ego frame", (
-    ArraySpec("boxes", "float32", ("N", 7), "[x, y, z, l, w, h m, yaw rad], ego frame",
+_AGENTS = _label_member(Agents.GROUP, "3D boxes and their futures, keyframe ego frame", {
+    "boxes": ("[x, y, z, l, w, h m, yaw rad], ego frame",
               "box centre, size (length, width, height), heading about +z from +x"),
-    ArraySpec("velocity", "float32", ("N", 2), "m/s, ego frame", "box velocity (NaN when unknown)"),
-    ArraySpec("det_label", "int64", ("N",), "index into DETECTION_CLASSES", "-1: not a detection class"),
-    ArraySpec("occ_label", "uint8", ("N",), "occupancy id", "class of the box in the occupancy table"),
-    ArraySpec("instance", "str", ("N",), "instance token", "identity across keyframes"),
-    ArraySpec("num_lidar_pts", "int64", ("N",), "count", "LiDAR points in the box"),
-    ArraySpec("visibility", "int64", ("N",), "level 1..4 (0 unknown)", "nuScenes visibility"),
-    ArraySpec("future", "float32", ("N", "T", 2), "metres, current ego frame", "future box centres (x, y)"),
-    ArraySpec("future_valid", "uint8", ("N", "T"), "0/1", "future position exists"),
-))
+    "velocity": ("m/s, ego frame", "box velocity (NaN when unknown)"),
+    "det_label": ("index into DETECTION_CLASSES", "-1: not a detection class"),
+    "occ_label": ("occupancy id", "class of the box in the occupancy table"),
+    "instance": ("instance token", "identity across keyframes"),
+    "num_lidar_pts": ("count", "LiDAR points in the box"),
+    "visibility": ("level 1..4 (0 unknown)", "nuScenes visibility"),
+    "future": ("metres, current ego frame", "future box centres (x, y)"),
+    "future_valid": ("0/1", "future position exists"),
+})
 
-_MAP = MemberSpec("map.npz", "npz", False, "map.npz", "vector map elements, keyframe ego frame", (
-    ArraySpec("polylines", "float32", ("M", "K", 2), "metres, ego frame", "polyline resampled to K points"),
-    ArraySpec("labels", "int64", ("M",), "index into MAP_CLASSES", "divider, ped_crossing, boundary"),
-))
+_MAP = _label_member(MapElements.GROUP, "vector map elements, keyframe ego frame", {
+    "polylines": ("metres, ego frame", "polyline resampled to K points"),
+    "labels": ("index into MAP_CLASSES", "divider, ped_crossing, boundary"),
+})
 
 _META = MemberSpec("meta.json", "json", True, "dataroot tables", "identifiers, flags and member checksums")
 

@@ -14,12 +14,13 @@ from datatools.boxes import points_in_boxes
 from datatools.classes import MAP_CLASSES, OCC_DYNAMIC, OCC_EMPTY
 from datatools.geometry import transform_points, yaw_to_matrix
 from datatools.grid import DEFAULT_GRID
+from datatools.label_groups import LABEL_GROUPS
 from datatools.nuscenes_source import NuScenesSource
 from labels.extras import EXTRA_FLAGS, SceneExtras
 from labels.trajectory import COMMAND_LEFT, COMMAND_STRAIGHT
 from shards.schema import member_spec
 
-SHARD_MEMBER = {"future": "future.npz", "trajectory": "ego.npz", "agents": "agents.npz", "map": "map.npz"}
+SHARD_MEMBER = {g.stem: g.member for g in LABEL_GROUPS}
 AGENT_CLASSES = (1, 8, *OCC_DYNAMIC)
 
 

@@ -20,6 +20,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from datatools import label_groups
 from datatools.boxes import Boxes3D
 from datatools.errors import DataError
 from datatools.geometry import invert_transform
@@ -33,8 +34,12 @@ __all__ = [
     "load_npz", "sample_from_label_arrays", "load_label_folder", "with_sensors",
 ]
 
-LABEL_FILE_NAMES: tuple[str, ...] = ("labels.npz", "future.npz", "trajectory.npz", "agents.npz", "map.npz")
+LABEL_FILE_NAMES: tuple[str, ...] = label_groups.LABEL_FILE_NAMES
 """The per-sample files of a label store (each optional)."""
+
+_OCC, _FUTURE, _EGO, _AGENTS, _MAP = (cls.GROUP.file for cls in (
+    label_groups.Occupancy, label_groups.FutureOccupancy, label_groups.EgoMotion, label_groups.Agents,
+    label_groups.MapElements))
 
 
 def decode_image_rgb(data: bytes, source: Path | str, sample: Optional[str] = None) -> np.ndarray:
@@ -127,29 +132,29 @@ def sample_from_label_arrays(token: str, scene: str, grid: GridSpec,
     """
     fields: dict = {}
     try:
-        if "labels.npz" in arrays:
-            a = arrays["labels.npz"]
-            fields["semantics"] = _get(a, "semantics", "labels.npz", token).astype(np.uint8)
+        if _OCC in arrays:
+            a = arrays[_OCC]
+            fields["semantics"] = _get(a, "semantics", _OCC, token).astype(np.uint8)
             for k in ("mask_lidar", "mask_camera"):
                 if k in a:
                     fields[k] = np.asarray(a[k]).astype(np.uint8)
             if "flow" in a:
                 fields["flow"] = np.asarray(a["flow"]).astype(np.float32)
-        if "future.npz" in arrays:
-            a = arrays["future.npz"]
-            fields["future_semantics"] = _get(a, "future_semantics", "future.npz", token).astype(np.uint8)
-            fields["future_valid"] = _get(a, "future_valid", "future.npz", token).astype(bool)
-        if "trajectory.npz" in arrays:
-            a = arrays["trajectory.npz"]
+        if _FUTURE in arrays:
+            a = arrays[_FUTURE]
+            fields["future_semantics"] = _get(a, "future_semantics", _FUTURE, token).astype(np.uint8)
+            fields["future_valid"] = _get(a, "future_valid", _FUTURE, token).astype(bool)
+        if _EGO in arrays:
+            a = arrays[_EGO]
             fields["ego"] = EgoMotion(
-                _get(a, "ego_history", "trajectory.npz", token).astype(np.float64),
-                _get(a, "ego_history_valid", "trajectory.npz", token).astype(bool),
-                _get(a, "ego_future", "trajectory.npz", token).astype(np.float64),
-                _get(a, "ego_future_valid", "trajectory.npz", token).astype(bool),
-                int(_get(a, "command", "trajectory.npz", token)) if "command" in a else -1)
-        if "agents.npz" in arrays:
-            a = arrays["agents.npz"]
-            b = _get(a, "boxes", "agents.npz", token).astype(np.float64).reshape(-1, 7)
+                _get(a, "ego_history", _EGO, token).astype(np.float64),
+                _get(a, "ego_history_valid", _EGO, token).astype(bool),
+                _get(a, "ego_future", _EGO, token).astype(np.float64),
+                _get(a, "ego_future_valid", _EGO, token).astype(bool),
+                int(_get(a, "command", _EGO, token)) if "command" in a else -1)
+        if _AGENTS in arrays:
+            a = arrays[_AGENTS]
+            b = _get(a, "boxes", _AGENTS, token).astype(np.float64).reshape(-1, 7)
             n = len(b)
             vel = np.asarray(a["velocity"], np.float64).reshape(n, 2) if "velocity" in a else np.full((n, 2), np.nan)
             label = np.asarray(a["occ_label"], np.int64).reshape(n) if "occ_label" in a else np.zeros(n, np.int64)
@@ -159,10 +164,10 @@ def sample_from_label_arrays(token: str, scene: str, grid: GridSpec,
                 fields["box_futures"] = np.asarray(a["future"], np.float64).reshape(n, -1, 2)
                 fields["box_futures_valid"] = (np.asarray(a["future_valid"], bool).reshape(n, -1)
                                                if "future_valid" in a else None)
-        if "map.npz" in arrays:
-            a = arrays["map.npz"]
-            fields["map"] = MapLayer(_get(a, "polylines", "map.npz", token).astype(np.float64),
-                                     _get(a, "labels", "map.npz", token).astype(np.int64))
+        if _MAP in arrays:
+            a = arrays[_MAP]
+            fields["map"] = MapLayer(_get(a, "polylines", _MAP, token).astype(np.float64),
+                                     _get(a, "labels", _MAP, token).astype(np.int64))
         if lidar_origin is not None:
             fields["lidar_origin"] = np.asarray(lidar_origin, np.float64).reshape(2)
         return VizSample(token=token, scene=scene, grid=grid, **fields)
