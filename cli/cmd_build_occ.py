@@ -11,13 +11,11 @@ from typing import Optional
 import typer
 
 from cli.errors import EXIT_DATA, handle_errors
+from labels.config import MODES
 
-
-class Mode(str, Enum):
-    """``--mode``: the values of ``labels.config.MODES``."""
-
-    default = "default"
-    faithful = "faithful"
+Mode = Enum("Mode", {mode: mode for mode in MODES}, type=str)
+"""``--mode``: the values of :data:`labels.config.MODES` (a light import, unlike the executors' and the
+scene task's modules, whose choices below are copied and kept in step by a test)."""
 
 
 class Executor(str, Enum):

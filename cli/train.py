@@ -18,15 +18,13 @@ from typing import List, Optional
 import typer
 
 from cli.errors import handle_errors
+from model.config import preset_names
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
 
 
-class Preset(str, Enum):
-    """``--config``: the presets of ``model.config.preset_names()``."""
-
-    tiny = "tiny"
-    paper = "paper"
+Preset = Enum("Preset", {name: name for name in preset_names()}, type=str)
+"""``--config``: the presets of :func:`model.config.preset_names` (model.config does not import torch)."""
 
 
 def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
