@@ -19,13 +19,17 @@ import numpy as np
 from datatools.horizons import FUTURE_STEPS, HISTORY_STEPS
 
 __all__ = ["Dim", "LabelArray", "LabelGroup", "Occupancy", "FutureOccupancy", "EgoMotion", "Agents",
-           "MapElements", "LABEL_GROUPS", "LABEL_FILE_NAMES", "HORIZONS", "group_of_file"]
+           "MapElements", "LABEL_GROUPS", "LABEL_FILE_NAMES", "HORIZONS", "MAP_POINTS", "group_of_file"]
 
 Dim = Union[int, str]
 """One axis of a documented shape: a fixed length or a symbol."""
 
 HORIZONS: dict[str, int] = {"F": FUTURE_STEPS, "T": FUTURE_STEPS, "P": HISTORY_STEPS}
 """The lengths the label build gives the horizon symbols (a reader takes them from the arrays)."""
+
+MAP_POINTS = 20
+"""``K``: the points per map polyline the label build resamples to (``labels.vectormap``) and the
+model's map head predicts (``model.config.HeadsConfig.map_points``)."""
 
 _GRID = ("X", "Y", "Z")
 

@@ -29,7 +29,7 @@ from shapely.ops import linemerge, unary_union
 
 from datatools.classes import MAP_CLASSES
 from datatools.geometry import matrix_to_yaw
-from datatools.label_groups import MapElements
+from datatools.label_groups import MAP_POINTS, MapElements
 
 __all__ = ["VectorMapConfig", "VectorMap", "MapIndex", "vector_map", "resample_polyline"]
 
@@ -49,7 +49,7 @@ class VectorMapConfig:
 
     patch_x: float = 60.0
     patch_y: float = 30.0
-    num_points: int = 20
+    num_points: int = MAP_POINTS
     min_length: float = 1e-3
 
 

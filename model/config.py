@@ -17,6 +17,7 @@ from typing import Any, Callable, Mapping, Union
 from datatools.classes import SEMANTIC_CLASSES
 from datatools.grid import DEFAULT_GRID, GridSpec
 from datatools.horizons import FUTURE_STEPS
+from datatools.label_groups import MAP_POINTS
 from model.config_io import apply_overrides, from_dict, to_dict
 
 DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
@@ -144,7 +145,7 @@ class HeadsConfig:
         num_agent_queries / num_map_queries: query counts.
         decoder_layers: query-decoder layers for agents and map elements.
         num_heads: attention heads of all query decoders.
-        map_points: points per map polyline (the data has 20).
+        map_points: points per map polyline (the labels' ``datatools.label_groups.MAP_POINTS``).
         map_range: ``(xmin, ymin, xmax, ymax)`` of the vector-map patch, ego frame.
         num_modes: motion modes per agent.
         future_steps: future keyframes (6 = 3 s at 2 Hz) of motion, flow and planning.
@@ -166,7 +167,7 @@ class HeadsConfig:
     num_map_queries: int = 100
     decoder_layers: int = 3
     num_heads: int = 8
-    map_points: int = 20
+    map_points: int = MAP_POINTS
     map_range: tuple[float, float, float, float] = (-30.0, -15.0, 30.0, 15.0)
     num_modes: int = 6
     future_steps: int = FUTURE_STEPS
@@ -279,7 +280,7 @@ class LossConfig:
     future_occ_weight: float = 0.5
     future_lovasz_weight: float = 0.5
     future_repr_weight: float = 0.0
-    future_loss_steps: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    future_loss_steps: tuple[int, ...] = tuple(range(1, FUTURE_STEPS + 1))
     flow_weight: float = 0.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0

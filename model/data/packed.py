@@ -19,6 +19,7 @@ label groups (their supervision flags say so), boxes and map elements padded to 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Optional
@@ -28,7 +29,8 @@ import torch
 
 from datatools.errors import DataError
 from datatools.grid import DEFAULT_GRID, GridSpec
-from datatools.horizons import FUTURE_STEPS
+from datatools.horizons import FUTURE_STEPS, HISTORY_STEPS
+from datatools.label_groups import MAP_POINTS
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from model.data.augment import (
@@ -41,7 +43,7 @@ from model.data.augment import (
 )
 from model.data.batch import Batch, Supervision
 from shards.reader import REDUCE_FLAGS
-from shards.sample import ShardSample
+from shards.sample import Agents, Calibration, EgoMotion, FutureOccupancy, MapElements, Occupancy, ShardSample
 
 __all__ = ["PackedBatch", "pack_samples", "concat_packed", "choose_reduce", "IMAGENET_MEAN", "IMAGENET_STD",
            "FLOW_DT"]
@@ -50,18 +52,8 @@ IMAGENET_MEAN = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)
 IMAGENET_STD = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
 FLOW_DT = 0.5
 """The label store's flow is metres per keyframe interval (0.5 s); the batch's is m/s."""
-_HISTORY = 4
-_MAP_POINTS = 20
 _SHARED_MIN_BYTES = 1 << 20
 _PRESHRINK = 1.5  # decoded images wider than this times what the model needs are area-shrunk first
-
-_PACKED_TENSORS = (
-    "images", "image_warp", "img_from_ego", "intrinsics", "ego_from_cam", "ego_from_lidar", "prev_ego_from_ego", "is_first",
-    "occ_semantics",
-    "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego", "gt_boxes", "gt_velocity",
-    "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask", "map_polylines", "map_labels", "map_mask",
-    "ego_future", "ego_future_mask", "ego_history", "ego_history_mask", "ego_velocity",
-    "command")
 
 
 @dataclass(frozen=True)
@@ -138,6 +130,11 @@ class PackedBatch:
                      scenes=list(self.scenes), prev_tokens=list(self.prev_tokens))
 
 
+_META_FIELDS = ("supervision", "tokens", "scenes", "prev_tokens", "out_size")
+_PACKED_TENSORS = tuple(f.name for f in fields(PackedBatch) if f.name not in _META_FIELDS)
+"""The PackedBatch fields that are tensors (pinned, moved and joined along the batch axis)."""
+
+
 def choose_reduce(in_width: int, out_width: int, max_scale: float) -> int:
     """Largest JPEG DCT reduction (1, 2, 4, 8) that still leaves at least the pixels the resize needs.
 
@@ -150,20 +147,16 @@ def choose_reduce(in_width: int, out_width: int, max_scale: float) -> int:
     return max(r for r in REDUCE_FLAGS if r == 1 or in_width / r >= need)
 
 
-_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float16): torch.float16, np.dtype(bool): torch.bool,
-                 np.dtype(np.float32): torch.float32, np.dtype(np.int64): torch.int64}
-
-
-def _alloc(shape: tuple[int, ...], dtype) -> np.ndarray:
-    """An uninitialised array (every element is written by the caller). Inside a DataLoader worker
+def _alloc(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor (every element is written by the caller). Inside a DataLoader worker
     the large ones live in shared memory from the start, so the transfer to the training process
     does not copy them again."""
     from torch.utils.data import get_worker_info
 
-    dtype = np.dtype(dtype)
-    if get_worker_info() is None or int(np.prod(shape)) * dtype.itemsize < _SHARED_MIN_BYTES:
-        return np.empty(shape, dtype)
-    return torch.empty(shape, dtype=_TORCH_DTYPES[dtype]).share_memory_().numpy()
+    t = torch.empty(shape, dtype=dtype)
+    if get_worker_info() is None or t.numel() * t.element_size() < _SHARED_MIN_BYTES:
+        return t
+    return t.share_memory_()
 
 
 def _fill(dst: np.ndarray, src: Optional[np.ndarray]) -> None:
@@ -190,88 +183,134 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
     Raises:
         DataError: a sample without any camera, or an undecodable JPEG (naming shard and sample).
     """
-    b, c = len(samples), len(CAMERA_CHANNELS)
-    shape = grid.shape
     decoded = [_decode(s, image_size, rngs[i] if rngs is not None else None, aug_scale, aug_flip)
                for i, s in enumerate(samples)]
+    packed = _absent_labels(samples, decoded, image_size, grid, sequential)
+    for i, (sample, cameras) in enumerate(zip(samples, decoded)):
+        _put_cameras(packed, i, cameras, sample.calib)
+        _put_occupancy(packed, i, sample.occupancy)
+        _put_future(packed, i, sample.future)
+        _put_agents(packed, i, sample.agents)
+        _put_map(packed, i, sample.map)
+        _put_ego(packed, i, sample.ego)
+    return dataclasses.replace(packed, gt_box_mask=packed.gt_labels >= 0, map_mask=packed.map_labels >= 0)
+
+
+def _absent_labels(samples: Sequence[ShardSample], decoded: Sequence[_Decoded], image_size: tuple[int, int],
+                   grid: GridSpec, sequential: bool) -> PackedBatch:
+    """The batch's PackedBatch with every label group at its neutral value (what an absent group
+    packs as: its supervision flag is off), the per-sample metadata and supervision filled in, and
+    room for the images at the largest decode size, the most boxes and the most map elements of
+    the batch (at least one each). The images and the per-sample grids are left uninitialised:
+    :func:`_put_cameras` and :func:`_put_occupancy` write every element of them."""
+    b, c, shape, f = len(samples), len(CAMERA_CHANNELS), grid.shape, FUTURE_STEPS
     hd = max(d.size[0] for d in decoded)
     wd = max(d.size[1] for d in decoded)
-    nmax = max([1, *(len(s.agents.det_label) for s in samples if s.agents is not None)])
-    mmax = max([1, *(len(s.map.labels) for s in samples if s.map is not None)])
-    a = {
-        "images": _alloc((b, c, hd, wd, 3), np.uint8),
-        "image_warp": np.tile(np.eye(3, dtype=np.float32), (b, c, 1, 1)),
-        "img_from_ego": np.zeros((b, c, 4, 4), np.float32), "intrinsics": np.zeros((b, c, 3, 3), np.float32),
-        "ego_from_cam": np.zeros((b, c, 4, 4), np.float32), "prev_ego_from_ego": np.zeros((b, 4, 4), np.float32),
-        "ego_from_lidar": np.zeros((b, 4, 4), np.float32),
-        "is_first": np.ones(b, bool),
-        "occ_semantics": _alloc((b, *shape), np.uint8), "mask_camera": _alloc((b, *shape), bool),
-        "flow": _alloc((b, *shape, 3), np.float16),
-        "future_semantics": _alloc((b, FUTURE_STEPS, *shape), np.uint8),
-        "future_valid": np.zeros((b, FUTURE_STEPS), bool),
-        "future_ego_from_ego": np.tile(np.eye(4, dtype=np.float32), (b, FUTURE_STEPS, 1, 1)),
-        "gt_boxes": np.zeros((b, nmax, 7), np.float32), "gt_velocity": np.zeros((b, nmax, 2), np.float32),
-        "gt_labels": np.full((b, nmax), -1, np.int64), "gt_future": np.zeros((b, nmax, FUTURE_STEPS, 2), np.float32),
-        "gt_future_mask": np.zeros((b, nmax, FUTURE_STEPS), bool),
-        "map_polylines": np.zeros((b, mmax, _MAP_POINTS, 2), np.float32), "map_labels": np.full((b, mmax), -1, np.int64),
-        "ego_future": np.zeros((b, FUTURE_STEPS, 3), np.float32), "ego_future_mask": np.zeros((b, FUTURE_STEPS), bool),
-        "ego_history": np.zeros((b, _HISTORY, 3), np.float32), "ego_history_mask": np.zeros((b, _HISTORY), bool),
-        "ego_velocity": np.zeros((b, 2), np.float32), "command": np.full(b, 2, np.int64),
-    }
-    flags = np.zeros((b, len(SUPERVISION_FLAGS)), bool)
-    for i, s in enumerate(samples):
-        d = decoded[i]
-        for k, img in enumerate(d.pixels):
-            if img is None or img.shape[:2] != (hd, wd):
-                a["images"][i, k] = 0  # absent camera, or padding around a smaller image
-            if img is not None:
-                a["images"][i, k, :img.shape[0], :img.shape[1]] = img
-        a["image_warp"][i], a["intrinsics"][i], a["img_from_ego"][i] = d.warp, d.intrinsics, d.img_from_ego
-        calib = s.calib
-        a["ego_from_cam"][i] = calib.ego_from_cam
-        a["prev_ego_from_ego"][i] = calib.prev_ego_from_ego
-        a["ego_from_lidar"][i] = calib.ego_from_lidar
-        a["is_first"][i] = bool(s.meta.is_first) if sequential else True
-        occ = s.occupancy
-        a["occ_semantics"][i] = occ.semantics if occ is not None else 0
-        a["mask_camera"][i] = occ.mask_camera if occ is not None and occ.mask_camera is not None else True
-        a["flow"][i] = occ.flow if occ is not None and occ.flow is not None else 0
-        fut = s.future
-        a["future_semantics"][i] = 0
-        if fut is not None:
-            _fill(a["future_valid"][i], fut.future_valid.astype(bool))
-            _fill(a["future_ego_from_ego"][i], fut.future_ego_from_ego)
-            _fill(a["future_semantics"][i], fut.future_semantics)
-        ag = s.agents
-        if ag is not None:
-            n = len(ag.det_label)
-            a["gt_boxes"][i, :n] = ag.boxes
-            a["gt_velocity"][i, :n] = np.nan_to_num(ag.velocity)  # unknown velocity -> 0 (the batch has no mask)
-            a["gt_labels"][i, :n] = ag.det_label
-            t = min(ag.future.shape[1], FUTURE_STEPS)
-            a["gt_future"][i, :n, :t] = ag.future[:, :t]
-            a["gt_future_mask"][i, :n, :t] = ag.future_valid[:, :t].astype(bool)
-        mp = s.map
-        if mp is not None:
-            m = len(mp.labels)
-            a["map_polylines"][i, :m] = mp.polylines
-            a["map_labels"][i, :m] = mp.labels
-        ego = s.ego
-        if ego is not None:
-            _fill(a["ego_future"][i], ego.ego_future)
-            _fill(a["ego_future_mask"][i], ego.ego_future_valid.astype(bool))
-            _fill(a["ego_history"][i], ego.ego_history)
-            _fill(a["ego_history_mask"][i], ego.ego_history_valid.astype(bool))
-            a["ego_velocity"][i] = np.nan_to_num(np.asarray(ego.ego_velocity, np.float32)[:2])
-            a["command"][i] = int(ego.command)
-        flags[i] = s.supervision.as_tuple()
-    t = {k: torch.from_numpy(v) for k, v in a.items()}
-    return PackedBatch(**t, gt_box_mask=t["gt_labels"] >= 0, map_mask=t["map_labels"] >= 0,
-                       supervision=Supervision(**{n: torch.from_numpy(flags[:, j].copy())
-                                                  for j, n in enumerate(SUPERVISION_FLAGS)}),
-                       tokens=[s.meta.token for s in samples], scenes=[s.meta.scene for s in samples],
-                       prev_tokens=[s.meta.prev if sequential and not s.meta.is_first else "" for s in samples],
-                       out_size=(int(image_size[0]), int(image_size[1])))
+    n = max([1, *(len(s.agents.det_label) for s in samples if s.agents is not None)])
+    m = max([1, *(len(s.map.labels) for s in samples if s.map is not None)])
+    flags = np.array([s.supervision.as_tuple() for s in samples], bool).reshape(b, len(SUPERVISION_FLAGS))
+
+    def zeros(*dims: int, dtype=torch.float32) -> torch.Tensor:
+        return torch.zeros(dims, dtype=dtype)
+
+    def eyes(*dims: int, size: int) -> torch.Tensor:
+        return torch.eye(size).repeat(*dims, 1, 1)
+
+    def full(*dims: int, value: int) -> torch.Tensor:
+        return torch.full(dims, value, dtype=torch.int64)
+
+    return PackedBatch(
+        images=_alloc((b, c, hd, wd, 3), torch.uint8), image_warp=eyes(b, c, size=3),
+        img_from_ego=zeros(b, c, 4, 4), intrinsics=zeros(b, c, 3, 3), ego_from_cam=zeros(b, c, 4, 4),
+        ego_from_lidar=zeros(b, 4, 4), prev_ego_from_ego=zeros(b, 4, 4),
+        is_first=torch.tensor([bool(s.meta.is_first) or not sequential for s in samples], dtype=torch.bool),
+        occ_semantics=_alloc((b, *shape), torch.uint8), mask_camera=_alloc((b, *shape), torch.bool),
+        flow=_alloc((b, *shape, 3), torch.float16),
+        future_semantics=_alloc((b, f, *shape), torch.uint8), future_valid=zeros(b, f, dtype=torch.bool),
+        future_ego_from_ego=eyes(b, f, size=4),
+        gt_boxes=zeros(b, n, 7), gt_velocity=zeros(b, n, 2), gt_labels=full(b, n, value=-1),
+        gt_box_mask=zeros(b, n, dtype=torch.bool), gt_future=zeros(b, n, f, 2),
+        gt_future_mask=zeros(b, n, f, dtype=torch.bool),
+        map_polylines=zeros(b, m, MAP_POINTS, 2), map_labels=full(b, m, value=-1),
+        map_mask=zeros(b, m, dtype=torch.bool),
+        ego_future=zeros(b, f, 3), ego_future_mask=zeros(b, f, dtype=torch.bool),
+        ego_history=zeros(b, HISTORY_STEPS, 3), ego_history_mask=zeros(b, HISTORY_STEPS, dtype=torch.bool),
+        ego_velocity=zeros(b, 2), command=full(b, value=2),
+        supervision=Supervision(**{name: torch.from_numpy(flags[:, j].copy())
+                                   for j, name in enumerate(SUPERVISION_FLAGS)}),
+        tokens=[s.meta.token for s in samples], scenes=[s.meta.scene for s in samples],
+        prev_tokens=[s.meta.prev if sequential and not s.meta.is_first else "" for s in samples],
+        out_size=(int(image_size[0]), int(image_size[1])))
+
+
+def _put_cameras(packed: PackedBatch, i: int, cameras: _Decoded, calib: Calibration) -> None:
+    """Sample ``i``'s decoded images (zeros for an absent camera and around a smaller image), their
+    pixel maps and the model-image intrinsics and projections, and its calibration."""
+    images = packed.images.numpy()
+    hd, wd = images.shape[2:4]
+    for k, img in enumerate(cameras.pixels):
+        if img is None or img.shape[:2] != (hd, wd):
+            images[i, k] = 0
+        if img is not None:
+            images[i, k, :img.shape[0], :img.shape[1]] = img
+    packed.image_warp.numpy()[i] = cameras.warp
+    packed.intrinsics.numpy()[i] = cameras.intrinsics
+    packed.img_from_ego.numpy()[i] = cameras.img_from_ego
+    packed.ego_from_cam.numpy()[i] = calib.ego_from_cam
+    packed.prev_ego_from_ego.numpy()[i] = calib.prev_ego_from_ego
+    packed.ego_from_lidar.numpy()[i] = calib.ego_from_lidar
+
+
+def _put_occupancy(packed: PackedBatch, i: int, occ: Optional[Occupancy]) -> None:
+    """Sample ``i``'s grids; without labels: semantics 0 (ignore), camera mask all True, flow 0."""
+    packed.occ_semantics.numpy()[i] = occ.semantics if occ is not None else 0
+    packed.mask_camera.numpy()[i] = occ.mask_camera if occ is not None and occ.mask_camera is not None else True
+    packed.flow.numpy()[i] = occ.flow if occ is not None and occ.flow is not None else 0
+
+
+def _put_future(packed: PackedBatch, i: int, fut: Optional[FutureOccupancy]) -> None:
+    """Sample ``i``'s future grids and poses (the steps that fit; the rest stay invalid, ignore 0)."""
+    semantics = packed.future_semantics.numpy()
+    semantics[i] = 0
+    if fut is None:
+        return
+    _fill(packed.future_valid.numpy()[i], fut.future_valid.astype(bool))
+    _fill(packed.future_ego_from_ego.numpy()[i], fut.future_ego_from_ego)
+    _fill(semantics[i], fut.future_semantics)
+
+
+def _put_agents(packed: PackedBatch, i: int, agents: Optional[Agents]) -> None:
+    """Sample ``i``'s boxes, classes and future centres in the first slots (the rest keep label -1)."""
+    if agents is None:
+        return
+    n = len(agents.det_label)
+    t = min(agents.future.shape[1], FUTURE_STEPS)
+    packed.gt_boxes.numpy()[i, :n] = agents.boxes
+    packed.gt_velocity.numpy()[i, :n] = np.nan_to_num(agents.velocity)  # unknown -> 0 (the batch has no mask)
+    packed.gt_labels.numpy()[i, :n] = agents.det_label
+    packed.gt_future.numpy()[i, :n, :t] = agents.future[:, :t]
+    packed.gt_future_mask.numpy()[i, :n, :t] = agents.future_valid[:, :t].astype(bool)
+
+
+def _put_map(packed: PackedBatch, i: int, vector_map: Optional[MapElements]) -> None:
+    """Sample ``i``'s polylines and classes in the first slots (the rest keep label -1)."""
+    if vector_map is None:
+        return
+    m = len(vector_map.labels)
+    packed.map_polylines.numpy()[i, :m] = vector_map.polylines
+    packed.map_labels.numpy()[i, :m] = vector_map.labels
+
+
+def _put_ego(packed: PackedBatch, i: int, ego: Optional[EgoMotion]) -> None:
+    """Sample ``i``'s waypoints, velocity and command; without them: invalid waypoints, 0 m/s, command 2."""
+    if ego is None:
+        return
+    _fill(packed.ego_future.numpy()[i], ego.ego_future)
+    _fill(packed.ego_future_mask.numpy()[i], ego.ego_future_valid.astype(bool))
+    _fill(packed.ego_history.numpy()[i], ego.ego_history)
+    _fill(packed.ego_history_mask.numpy()[i], ego.ego_history_valid.astype(bool))
+    packed.ego_velocity.numpy()[i] = np.nan_to_num(np.asarray(ego.ego_velocity, np.float32)[:2])
+    packed.command.numpy()[i] = int(ego.command)
 
 
 @dataclass(frozen=True)
@@ -352,7 +391,7 @@ def concat_packed(parts: Sequence[PackedBatch]) -> PackedBatch:
     out = {}
     for f in fields(PackedBatch):
         name = f.name
-        if name in ("supervision", "tokens", "scenes", "prev_tokens", "out_size"):
+        if name in _META_FIELDS:
             continue
         ts = [getattr(p, name) for p in parts]
         if name == "images":
