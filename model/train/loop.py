@@ -48,8 +48,9 @@ from model.losses.class_weights import (
     with_class_weights_from_counts,
 )
 from model.losses.total import LOSS_TERMS as _TERM_TABLE
-from model.nn.gaussianad import build_model, compute_losses
+from model.nn.gaussianad import LossOutput, build_model, compute_losses
 from model.nn.occupancy import NUM_OCC_CHANNELS
+from model.nn.output import ModelOutput
 from model.nn.temporal import TemporalFrame, TemporalState
 from model.nn.weights import random_frozen_backbone
 from model.train.checkpoint import (
@@ -294,6 +295,22 @@ class _Window:
         self.samples = 0
         self.start = time.perf_counter()
 
+    def add_terms(self, losses: LossOutput) -> None:
+        """A micro-batch's loss terms, each weighted by the samples it was computed on."""
+        for name, term in losses.terms():
+            value = float(term.value.detach())
+            if term.samples and math.isfinite(value):
+                k = LOSS_TERMS.index(name)
+                self.term_sums[k] += value * term.samples
+                self.term_samples[k] += term.samples
+
+    def add_step(self, loss: float, samples: int, grad_norm: float) -> None:
+        """An optimizer step's total loss and samples; the last finite gradient norm is kept."""
+        self.loss_sum += loss
+        self.steps += 1
+        self.samples += samples
+        self.grad_norm = grad_norm if math.isfinite(grad_norm) else self.grad_norm
+
     def reduced(self, device: torch.device) -> tuple[float, np.ndarray, np.ndarray, float, int]:
         t = torch.tensor([self.loss_sum, float(self.steps), self.samples, *self.term_sums, *self.term_samples],
                          dtype=torch.float64, device=device)
@@ -332,181 +349,260 @@ def _determinism(enabled: bool, device: torch.device):
         torch.set_num_threads(threads)
 
 
+@dataclass
+class _Progress:
+    """What one optimizer step hands the next, and a checkpoint saves: the step count, the
+    micro-batches drawn from the stream, the steps skipped as non-finite, the temporal state."""
+
+    step: int = 0
+    micro_batches: int = 0
+    skipped: int = 0
+    temporal: Optional[TemporalState] = None
+
+
+@dataclass(frozen=True)
+class _Optimization:
+    """The trained model and what updates it."""
+
+    model: nn.Module
+    optimizer: torch.optim.AdamW
+    scaler: torch.amp.GradScaler
+    schedule: CosineSchedule
+
+    @property
+    def use_scaler(self) -> bool:
+        return self.scaler.is_enabled()
+
+
+@dataclass(frozen=True)
+class _StepResult:
+    """One optimizer step: its mean total loss over the micro-batches, the gradient norm before
+    clipping (may be non-finite), and the last micro-batch with the model's output on it."""
+
+    loss: float
+    grad_norm: float
+    batch: Batch
+    output: ModelOutput
+
+
 def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
+    """:func:`train` on this rank: set up (class weights, model, optimizer, a resumed checkpoint,
+    the data stream, the run log), then optimizer steps, logging and checkpointing on schedule."""
     cfg = run.train
     out = Path(run.out)
-    ckpt_dir = out / "checkpoints"
-    if ctx.is_main:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
     ck = load_checkpoint(run.resume, map_location="cpu") if run.resume is not None else None
     run = dataclasses.replace(run, model=_class_weighted(run, ck, ctx))
+    opt = _build_optimization(run, ctx)
+    progress = _resume(ck, run, opt, ctx, out) if ck is not None else _Progress()
+    first_step = progress.step
+
+    ddp_model = wrap_ddp(opt.model, ctx, cfg.find_unused_parameters)
+    ddp_model.train()
+    batches: Iterator[Batch] = build_loader(stream_config(run, ctx.rank, ctx.world_size, progress.step,
+                                                          progress.micro_batches, ctx.device.type == "cuda"))
+    config_doc = {"model": config_to_dict(run.model), "train": cfg.to_dict(), "data": run.data.to_dict()}
+    log = _RunLog(out, ctx, run, config_doc, progress.step)
+    window = _Window()
+    last_loss = float("nan")
+    last_ckpt: Optional[Path] = None
+    t0 = time.perf_counter()
+    try:
+        while progress.step < cfg.steps:
+            result = _optimizer_step(run, ctx, opt, ddp_model, batches, progress, window)
+            step = progress.step
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                last_loss = log.write(window, step, opt.optimizer.param_groups[0]["lr"], progress.skipped,
+                                      time.perf_counter() - t0)
+                window.reset()
+            if cfg.image_every and step % cfg.image_every == 0:
+                log.picture(result.output, result.batch, run.model, step)
+            log.advance()
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                last_ckpt = _save(out / "checkpoints", run, ctx, opt, progress, config_doc)
+    finally:
+        log.close()
+        close = getattr(batches, "close", None)
+        if close is not None:
+            close()
+    seconds = time.perf_counter() - t0
+    _write_rank_report(out, ctx, progress.step, progress.micro_batches, opt.model)
+    samples_per_step = cfg.batch_size * cfg.accumulate * ctx.world_size
+    done = progress.step - first_step
+    return TrainSummary(steps=progress.step, first_step=first_step, last_loss=last_loss,
+                        nonfinite_skips=progress.skipped, seconds=seconds,
+                        samples_per_s=done * samples_per_step / max(seconds, 1e-9), checkpoint=last_ckpt,
+                        world_size=ctx.world_size)
+
+
+def _build_optimization(run: TrainRun, ctx: DistContext) -> _Optimization:
+    """The seeded model (on the label prior when ``model.init_from_labels`` and not resuming),
+    AdamW, the fp16 gradient scaler (a no-op unless CUDA with ``amp=fp16``) and the schedule."""
+    cfg = run.train
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     model = build_model(run.model).to(ctx.device)
     if run.resume is None and run.model.model.init_from_labels:
         _init_from_training_labels(model, run)
-    optimizer = build_optimizer(model, cfg)
-    use_scaler = ctx.device.type == "cuda" and cfg.amp == "fp16"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
-    schedule = _schedule(cfg)
+    scaler = torch.amp.GradScaler("cuda", enabled=ctx.device.type == "cuda" and cfg.amp == "fp16")
+    return _Optimization(model, build_optimizer(model, cfg), scaler, _schedule(cfg))
 
-    step, micro_batches, skipped = 0, 0, 0
-    temporal: Optional[TemporalState] = None
-    if ck is not None:
-        _check_resume(ck, run)
-        model.load_state_dict(ck.model)
-        optimizer.load_state_dict(ck.optimizer)
-        if use_scaler and ck.scaler:
-            scaler.load_state_dict(ck.scaler)
-        restore_rng(ck.rng)
-        step, micro_batches = ck.step, ck.micro_batches
-        skipped = int(ck.counters.get("nonfinite_skips", 0))
-        temporal = _state_from(list(ck.temporal), ctx.device)
-        if ctx.is_main:
-            _truncate_log(out / "metrics.jsonl", step)
-    first_step = step
 
-    ddp_model = wrap_ddp(model, ctx, cfg.find_unused_parameters)
-    ddp_model.train()
-    stream = stream_config(run, ctx.rank, ctx.world_size, step, micro_batches, ctx.device.type == "cuda")
-    batches: Iterator[Batch] = build_loader(stream)
-
-    config_doc = {"model": config_to_dict(run.model), "train": cfg.to_dict(), "data": run.data.to_dict()}
-    writer = None
-    log_file = None
-    bar = None
+def _resume(ck: Checkpoint, run: TrainRun, opt: _Optimization, ctx: DistContext, out: Path) -> _Progress:
+    """Load a checkpoint that matches the run (:func:`_check_resume`) into the model, optimizer,
+    scaler and RNGs; the log loses the records written after it."""
+    _check_resume(ck, run)
+    opt.model.load_state_dict(ck.model)
+    opt.optimizer.load_state_dict(ck.optimizer)
+    if opt.use_scaler and ck.scaler:
+        opt.scaler.load_state_dict(ck.scaler)
+    restore_rng(ck.rng)
     if ctx.is_main:
+        _truncate_log(out / "metrics.jsonl", ck.step)
+    return _Progress(step=ck.step, micro_batches=ck.micro_batches,
+                     skipped=int(ck.counters.get("nonfinite_skips", 0)),
+                     temporal=_state_from(list(ck.temporal), ctx.device))
+
+
+def _optimizer_step(run: TrainRun, ctx: DistContext, opt: _Optimization, ddp_model: nn.Module,
+                    batches: Iterator[Batch], progress: _Progress, window: _Window) -> _StepResult:
+    """One optimizer step over ``train.accumulate`` micro-batches; advances ``progress`` and adds
+    to ``window``.
+
+    Raises:
+        TrainingDiverged: this step was non-finite and more than ``train.max_nonfinite`` were.
+    """
+    cfg = run.train
+    factor = opt.schedule.factor(progress.step)
+    for group in opt.optimizer.param_groups:
+        group["lr"] = group["base_lr"] * factor
+    opt.optimizer.zero_grad(set_to_none=True)
+    local_bad = False
+    step_loss = 0.0
+    for micro in range(cfg.accumulate):
+        batch = next(batches).to(ctx.device, non_blocking=True)
+        progress.micro_batches += 1
+        sync = micro == cfg.accumulate - 1 or not ctx.distributed
+        with (contextlib.nullcontext() if sync else ddp_model.no_sync()):
+            with _autocast(ctx, cfg):
+                output = ddp_model(batch, progress.temporal if cfg.scene_sequential else None)
+                losses = compute_losses(output, batch, run.model)
+            total = losses.total.float()
+            if not bool(torch.isfinite(total)):
+                # Still run a backward (of zeros) so every rank takes part in the reduction.
+                local_bad = True
+                total = torch.zeros((), device=ctx.device)
+            loss = touch_all_parameters(ddp_model, total) / cfg.accumulate
+            opt.scaler.scale(loss).backward()
+        if cfg.scene_sequential:
+            progress.temporal = output.state
+        step_loss += float(total.detach()) / cfg.accumulate
+        window.add_terms(losses)
+    bad = any_rank(local_bad, ctx.device) if ctx.distributed else local_bad
+    if opt.use_scaler:
+        opt.scaler.unscale_(opt.optimizer)
+    params = [p for p in opt.model.parameters() if p.requires_grad]
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
+    # With fp16 an infinite norm is the scaler's business (it skips and lowers the scale).
+    bad = bad or (not math.isfinite(grad_norm) and not opt.use_scaler)
+    if bad:
+        opt.optimizer.zero_grad(set_to_none=True)
+        progress.skipped += 1
+        if progress.skipped > cfg.max_nonfinite:
+            raise TrainingDiverged(f"{progress.skipped} steps had a non-finite loss or gradient (limit "
+                                   f"train.max_nonfinite={cfg.max_nonfinite}); last at step {progress.step}")
+    else:
+        opt.scaler.step(opt.optimizer)
+    opt.scaler.update()
+    progress.step += 1
+    window.add_step(step_loss, cfg.batch_size * cfg.accumulate, grad_norm)
+    return _StepResult(step_loss, grad_norm, batch, output)
+
+
+def _save(ckpt_dir: Path, run: TrainRun, ctx: DistContext, opt: _Optimization, progress: _Progress,
+          config_doc: dict) -> Path:
+    """Rank 0 writes ``step-XXXXXXXX.pt`` (everything the next step depends on), points ``last.pt``
+    at it and prunes old ones; every rank waits for it and returns its path."""
+    path = step_checkpoint_path(ckpt_dir, progress.step)
+    if ctx.is_main:
+        save_checkpoint(
+            path, step=progress.step, micro_batches=progress.micro_batches, model=opt.model.state_dict(),
+            optimizer=opt.optimizer.state_dict(), scaler=opt.scaler.state_dict(),
+            schedule=dataclasses.asdict(opt.schedule), rng=capture_rng(),
+            counters={"nonfinite_skips": progress.skipped}, config=config_doc,
+            schema_version=run.data.schema_version, temporal=_state_tensors(progress.temporal))
+        link_last(path)
+        prune_checkpoints(ckpt_dir, run.train.keep_checkpoints)
+    barrier()
+    return path
+
+
+class _RunLog:
+    """Rank 0's outputs of a run: ``config.json``, ``metrics.jsonl``, TensorBoard and the progress
+    bar (on other ranks every method only takes part in the reductions)."""
+
+    def __init__(self, out: Path, ctx: DistContext, run: TrainRun, config_doc: dict, step: int) -> None:
+        self.ctx = ctx
+        self.file = None
+        self.writer = None
+        self.bar = None
+        if not ctx.is_main:
+            return
+        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(config_doc, indent=1, sort_keys=True))
-        log_file = open(out / "metrics.jsonl", "a")
-        if cfg.tensorboard:
+        self.file = open(out / "metrics.jsonl", "a")
+        if run.train.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            writer = SummaryWriter(str(out / "tensorboard"), purge_step=step + 1 if step else None)
-        bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", disable=not run.progress,
-                   dynamic_ncols=True)
+            self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=step + 1 if step else None)
+        self.bar = tqdm(total=run.train.steps, initial=step, desc="train", unit="step", disable=not run.progress,
+                        dynamic_ncols=True)
 
-    window = _Window()
-    last_loss = float("nan")
-    last_ckpt: Optional[Path] = None
-    t0 = time.perf_counter()
-    samples_per_step = cfg.batch_size * cfg.accumulate * ctx.world_size
-    params = [p for p in model.parameters() if p.requires_grad]
-    try:
-        while step < cfg.steps:
-            factor = schedule.factor(step)
-            for group in optimizer.param_groups:
-                group["lr"] = group["base_lr"] * factor
-            optimizer.zero_grad(set_to_none=True)
-            local_bad = False
-            step_loss = 0.0
-            for micro in range(cfg.accumulate):
-                batch = next(batches).to(ctx.device, non_blocking=True)
-                micro_batches += 1
-                sync = micro == cfg.accumulate - 1 or not ctx.distributed
-                with (contextlib.nullcontext() if sync else ddp_model.no_sync()):
-                    with _autocast(ctx, cfg):
-                        output = ddp_model(batch, temporal if cfg.scene_sequential else None)
-                        losses = compute_losses(output, batch, run.model)
-                    total = losses.total.float()
-                    finite = bool(torch.isfinite(total))
-                    if not finite:
-                        # Still run a backward (of zeros) so every rank takes part in the reduction.
-                        local_bad = True
-                        total = torch.zeros((), device=ctx.device)
-                    loss = touch_all_parameters(ddp_model, total) / cfg.accumulate
-                    scaler.scale(loss).backward()
-                if cfg.scene_sequential:
-                    temporal = output.state
-                step_loss += float(total.detach()) / cfg.accumulate
-                for name, term in losses.terms():
-                    value = float(term.value.detach())
-                    if term.samples and math.isfinite(value):
-                        k = LOSS_TERMS.index(name)
-                        window.term_sums[k] += value * term.samples
-                        window.term_samples[k] += term.samples
-            bad = any_rank(local_bad, ctx.device) if ctx.distributed else local_bad
-            if use_scaler:
-                scaler.unscale_(optimizer)
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
-            # With fp16 an infinite norm is the scaler's business (it skips and lowers the scale).
-            bad = bad or (not math.isfinite(grad_norm) and not use_scaler)
-            if bad:
-                optimizer.zero_grad(set_to_none=True)
-                skipped += 1
-                if skipped > cfg.max_nonfinite:
-                    raise TrainingDiverged(f"{skipped} steps had a non-finite loss or gradient (limit "
-                                           f"train.max_nonfinite={cfg.max_nonfinite}); last at step {step}")
-            else:
-                scaler.step(optimizer)
-            scaler.update()
-            step += 1
-            window.loss_sum += step_loss
-            window.steps += 1
-            window.samples += cfg.batch_size * cfg.accumulate
-            window.grad_norm = grad_norm if math.isfinite(grad_norm) else window.grad_norm
+    def write(self, window: _Window, step: int, lr: float, skipped: int, time_s: float) -> float:
+        """Reduce the window over ranks and log it; returns its mean total loss."""
+        elapsed = time.perf_counter() - window.start
+        loss_mean, term_sums, term_samples, samples, _ = window.reduced(self.ctx.device)
+        if self.file is None:
+            return loss_mean
+        record = {"step": step, "loss": loss_mean, "lr": lr, "grad_norm": window.grad_norm,
+                  "samples_per_s": samples / max(elapsed, 1e-9), "nonfinite_skips": skipped, "time_s": time_s}
+        for k, name in enumerate(LOSS_TERMS):
+            used = int(term_samples[k])
+            record[f"loss/{name}"] = float(term_sums[k] / used) if used else None
+            record[f"samples/{name}"] = used
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for key, value in record.items():
+                if key != "step" and value is not None:
+                    self.writer.add_scalar(key if "/" in key else f"train/{key}", value, step)
+        if self.bar is not None:
+            self.bar.set_postfix({"loss": f"{loss_mean:.3f}", "samples/s": f"{record['samples_per_s']:.1f}",
+                                  **{t: f"{record[f'loss/{t}']:.3f}" for t in _BAR_TERMS
+                                     if record[f"loss/{t}"] is not None}}, refresh=False)
+        return loss_mean
 
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                elapsed = time.perf_counter() - window.start
-                loss_mean, term_sums, term_samples, samples, n = window.reduced(ctx.device)
-                last_loss = loss_mean
-                if ctx.is_main:
-                    record = {"step": step, "loss": loss_mean, "lr": optimizer.param_groups[0]["lr"],
-                              "grad_norm": window.grad_norm, "samples_per_s": samples / max(elapsed, 1e-9),
-                              "nonfinite_skips": skipped, "time_s": time.perf_counter() - t0}
-                    for k, name in enumerate(LOSS_TERMS):
-                        used = int(term_samples[k])
-                        record[f"loss/{name}"] = float(term_sums[k] / used) if used else None
-                        record[f"samples/{name}"] = used
-                    log_file.write(json.dumps(record) + "\n")
-                    log_file.flush()
-                    if writer is not None:
-                        for key, value in record.items():
-                            if key != "step" and value is not None:
-                                writer.add_scalar(key if "/" in key else f"train/{key}", value, step)
-                    if bar is not None:
-                        bar.set_postfix({"loss": f"{loss_mean:.3f}", "samples/s": f"{record['samples_per_s']:.1f}",
-                                         **{t: f"{record[f'loss/{t}']:.3f}" for t in _BAR_TERMS
-                                            if record[f"loss/{t}"] is not None}}, refresh=False)
-                window.reset()
-            if writer is not None and cfg.image_every and step % cfg.image_every == 0:
-                picture = _picture(output, batch, run.model)
-                if picture is not None:
-                    writer.add_image("train/prediction_vs_truth", picture, step, dataformats="HWC")
-            if bar is not None:
-                bar.update(1)
+    def picture(self, output: ModelOutput, batch: Batch, model_cfg: GaussianADConfig, step: int) -> None:
+        """Prediction versus truth on TensorBoard (when it is on)."""
+        if self.writer is None:
+            return
+        picture = _picture(output, batch, model_cfg)
+        if picture is not None:
+            self.writer.add_image("train/prediction_vs_truth", picture, step, dataformats="HWC")
 
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                if ctx.is_main:
-                    last_ckpt = save_checkpoint(
-                        step_checkpoint_path(ckpt_dir, step), step=step, micro_batches=micro_batches,
-                        model=model.state_dict(), optimizer=optimizer.state_dict(), scaler=scaler.state_dict(),
-                        schedule=dataclasses.asdict(schedule), rng=capture_rng(),
-                        counters={"nonfinite_skips": skipped}, config=config_doc,
-                        schema_version=run.data.schema_version, temporal=_state_tensors(temporal))
-                    link_last(last_ckpt)
-                    prune_checkpoints(ckpt_dir, cfg.keep_checkpoints)
-                else:
-                    last_ckpt = step_checkpoint_path(ckpt_dir, step)
-                barrier()
-    finally:
-        if bar is not None:
-            bar.close()
-        if log_file is not None:
-            log_file.close()
-        if writer is not None:
-            writer.close()
-        close = getattr(batches, "close", None)
-        if close is not None:
-            close()
-    seconds = time.perf_counter() - t0
-    _write_rank_report(out, ctx, step, micro_batches, model)
-    done = step - first_step
-    return TrainSummary(steps=step, first_step=first_step, last_loss=last_loss, nonfinite_skips=skipped,
-                        seconds=seconds, samples_per_s=done * samples_per_step / max(seconds, 1e-9),
-                        checkpoint=last_ckpt, world_size=ctx.world_size)
+    def advance(self) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.file is not None:
+            self.file.close()
+        if self.writer is not None:
+            self.writer.close()
 
 
-def _picture(output, batch: Batch, model_cfg: GaussianADConfig) -> Optional[np.ndarray]:
+def _picture(output: ModelOutput, batch: Batch, model_cfg: GaussianADConfig) -> Optional[np.ndarray]:
     """Prediction versus truth (occupancy and plan) of the batch's first sample that has either
     label, as an RGB image; None when no sample has one."""
     from datatools.viz.compare import PredictionPair, render_prediction
