@@ -10,14 +10,18 @@ Three ways to name the sample:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 
 from cli.errors import handle_errors
 from datatools.errors import DataError
+from datatools.grid import GridSpec
 from datatools.viz.sample import VizSample
 from datatools.viz.show import ShowOptions, render_sample
+
+if TYPE_CHECKING:
+    from shards.sample import ShardSample
 
 
 def show(
@@ -161,28 +165,17 @@ def _from_shards(shards: Path, index: Optional[int], token: Optional[str]) -> Vi
     return _shard_to_viz(decode_images(wanted), grid)
 
 
-def _shard_to_viz(s, grid) -> VizSample:
+def _shard_to_viz(s: ShardSample, grid: Optional[GridSpec]) -> VizSample:
     """A decoded :class:`shards.sample.ShardSample` as a :class:`VizSample` (one conversion path: the
     label-store arrays, keyed by the label-store file each shard member comes from)."""
-    from dataclasses import fields
-
     import numpy as np
 
     from datatools.geometry import invert_transform
-    from datatools.grid import GridSpec
     from datatools.records import CAMERA_CHANNELS
     from datatools.viz.inputs import sample_from_label_arrays, with_sensors
     from datatools.viz.sample import CameraView
-    from shards.label_store import LABEL_FILES
 
-    groups = {"occ.npz": s.occupancy, "future.npz": s.future, "ego.npz": s.ego, "agents.npz": s.agents,
-              "map.npz": s.map}
-    arrays = {}
-    for member, file_name in LABEL_FILES:
-        group = groups.get(member)
-        if group is not None:
-            arrays[file_name] = {f.name: getattr(group, f.name) for f in fields(group)
-                                 if getattr(group, f.name) is not None}
+    arrays = {group.GROUP.file: group.arrays() for group in s.label_groups()}
     if grid is None:  # a lone .tar: take the grid's shape from the occupancy, the default range otherwise
         grid = GridSpec()
         if s.occupancy is not None and tuple(s.occupancy.semantics.shape) != grid.shape:

@@ -10,7 +10,7 @@ collate casts, and so copies, them for the model; copy before writing into one).
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 
@@ -126,6 +126,11 @@ class ShardSample:
     agents: Optional[Agents] = None
     map: Optional[MapElements] = None
     images: Optional[np.ndarray] = None
+
+    def label_groups(self) -> tuple[Union[Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements], ...]:
+        """The label groups the sample has, in shard member order (each names its ``GROUP``)."""
+        present = (self.occupancy, self.future, self.ego, self.agents, self.map)
+        return tuple(g for g in present if g is not None)
 
     def jpeg_of(self, channel: str) -> Optional[bytes]:
         """The JPEG of one channel (e.g. ``CAM_FRONT``), or None."""

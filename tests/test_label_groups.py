@@ -27,7 +27,7 @@ from datatools.label_groups import (
 )
 from datatools.records import Annotations
 from shards.label_store import LABEL_FILES
-from shards.sample import GROUP_TYPES
+from shards.sample import GROUP_TYPES, ShardSample
 from shards.schema import MEMBERS, check_array, member_spec
 
 GRID = GridSpec((-10.0, -10.0, -2.0), (10.0, 10.0, 2.0), (1.0, 1.0, 1.0))
@@ -74,6 +74,17 @@ def test_optional_occupancy_arrays_are_left_out_and_order_is_kept():
     both = Occupancy(semantics=sem, mask_camera=mask, mask_lidar=mask).arrays()
     assert list(both) == ["semantics", "mask_lidar", "mask_camera"]
     _conforms(Occupancy.GROUP, both)
+
+
+def test_a_shard_sample_lists_the_groups_it_has_in_member_order():
+    arrays = label_arrays("0123456789abcdef" * 2, GRID)
+    groups = {cls: cls(**arrays[cls.GROUP.stem]) for cls in GROUP_CLASSES}
+    whole = ShardSample(None, None, None, (), occupancy=groups[Occupancy], future=groups[FutureOccupancy],
+                        ego=groups[EgoMotion], agents=groups[Agents], map=groups[MapElements])
+    assert [g.GROUP for g in whole.label_groups()] == list(LABEL_GROUPS)
+    part = ShardSample(None, None, None, (), map=groups[MapElements], occupancy=groups[Occupancy])
+    assert [g.GROUP.member for g in part.label_groups()] == ["occ.npz", "map.npz"]
+    assert ShardSample(None, None, None, ()).label_groups() == ()
 
 
 def _annotations(kfs) -> list[Annotations]:
