@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, replace
 
+from datatools.config_io import from_dict, to_dict
 from datatools.grid import DEFAULT_GRID, GridSpec
 from labels.heights import HeightConfig
 
@@ -135,27 +136,20 @@ class OccConfig:
                 raise ValueError(f"OccConfig.{name} must be >= 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
-        """JSON-ready dict of every field (the grid as :meth:`GridSpec.to_dict`)."""
-        out = asdict(self)
+        """JSON-ready dict of every field by the rules of :mod:`datatools.config_io` (the grid as
+        :meth:`GridSpec.to_dict`, which also records its shape)."""
+        out = to_dict(self)
         out["grid"] = self.grid.to_dict()
-        out["ego_half_extent"] = list(self.ego_half_extent)
         return out
 
     @classmethod
     def from_dict(cls, d: dict) -> OccConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a manifest from another version)."""
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown OccConfig fields: {sorted(unknown)}")
-        kw = dict(d)
-        if "grid" in kw:
-            kw["grid"] = GridSpec.from_dict(kw["grid"])
-        if "ego_half_extent" in kw:
-            kw["ego_half_extent"] = tuple(kw["ego_half_extent"])
-        if "heights" in kw:
-            kw["heights"] = HeightConfig(**kw["heights"])
-        return cls(**kw)
+        """Inverse of :meth:`to_dict`, parsed by the rules of :mod:`datatools.config_io`; unknown keys
+        are an error (a manifest from another version)."""
+        rest = dict(d)
+        grid = rest.pop("grid", None)
+        config = from_dict(cls, rest, what="label config")
+        return config if grid is None else replace(config, grid=GridSpec.from_dict(grid))
 
     def fingerprint(self) -> str:
         """Short stable hash of the configuration (first 16 hex digits of a SHA-256)."""

@@ -35,6 +35,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from datatools.classes import OCC_EMPTY
+from datatools.config_io import to_dict
 from datatools.errors import DataError
 from datatools.geometry import transform_points
 from datatools.grid import GridSpec
@@ -88,10 +89,8 @@ class ExtrasConfig:
     ego_half_extent: tuple[float, float, float] = (3.0, 3.0, 3.0)
 
     def to_dict(self) -> dict:
-        """JSON-ready dict of every field."""
-        d = asdict(self)
-        d["ego_half_extent"] = list(self.ego_half_extent)
-        d["visibility"]["camera_bands"] = list(self.visibility.camera_bands)
+        """JSON-ready dict of every field (rules of :mod:`datatools.config_io`) and the horizons."""
+        d = to_dict(self)
         d["future_steps"] = FUTURE_STEPS
         d["agent_future_steps"] = FUTURE_STEPS
         return d

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Union
 
 from datatools.classes import SEMANTIC_CLASSES
+from datatools.config_io import apply_overrides, from_dict, to_dict
 from datatools.grid import DEFAULT_GRID, GridSpec
 from datatools.horizons import FUTURE_STEPS
 from datatools.label_groups import MAP_POINTS
-from model.config_io import apply_overrides, from_dict, to_dict
 
 DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
 """Valid ``model.backbone.dcn_impl`` values (see :mod:`model.nn.deform_conv`)."""
@@ -360,7 +360,7 @@ def build_config(name: str, overrides: Mapping[str, OverrideValue] | None = None
         name: ``"tiny"`` or ``"paper"``.
         overrides: e.g. ``{"model.num_gaussians": "2048", "model.grid.voxel_size": "1,1,1",
             "loss.occ_weight": 2}``. Strings are parsed to the field's type, other values must
-            already have it (the rules are :mod:`model.config_io`'s).
+            already have it (the rules are :mod:`datatools.config_io`'s).
     Raises:
         ValueError: unknown preset, unknown key (the message lists the valid ones), bad value, or a
             combination that cannot work (e.g. a prediction grid that does not tile the label grid).

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Union
 
-from model.config_io import apply_overrides, from_dict, to_dict
+from datatools.config_io import apply_overrides, from_dict, to_dict
 
 __all__ = ["TrainConfig", "build_train_config", "preset_train_config", "train_config_from_dict", "AMP_MODES",
            "RESUME_DATA_MODES"]
@@ -140,7 +140,7 @@ def build_train_config(overrides: Union[Mapping[str, Any], None] = None,
     Args:
         overrides: ``{"steps": "200", "lr": 1e-4, ...}``; keys may carry the ``train.`` prefix the
             command line uses. Strings are parsed to the field's type (the rules are
-            :mod:`model.config_io`'s).
+            :mod:`datatools.config_io`'s).
         base: the config to start from (defaults).
     Raises:
         ValueError: unknown key (the message lists the valid ones), unparsable or invalid value.

@@ -1,4 +1,4 @@
-"""The one rule set that parses, overrides and serialises every configuration (model.config_io)."""
+"""The one rule set that parses, overrides and serialises every configuration (datatools.config_io)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import dataclasses
 
 import pytest
 
+from datatools.config_io import apply_overrides, from_dict, parse_value, to_dict
 from model.config import build_config
-from model.config_io import apply_overrides, from_dict, parse_value, to_dict
 from model.train.train_config import build_train_config
 
 
@@ -86,3 +86,21 @@ def test_model_and_train_configs_share_the_rules():
     assert build_train_config({"steps": "3_000"}).steps == 3000
     assert build_config("tiny", {"model.backbone.norm_eval": "yes"}).model.backbone.norm_eval is True
     assert build_train_config({"augment": "no"}).augment is False
+
+
+def test_the_label_config_round_trips_by_the_same_rules():
+    from labels.config import OccConfig
+    from labels.heights import HeightConfig
+
+    cfg = OccConfig(mode="faithful", heights=HeightConfig(recover=False, min_cells=12), ego_half_extent=(2, 2, 3))
+    doc = cfg.to_dict()
+    assert doc["grid"]["shape"] == list(cfg.grid.shape) and doc["ego_half_extent"] == [2.0, 2.0, 3.0]
+    assert OccConfig.from_dict(doc) == cfg and doc["heights"] == to_dict(cfg.heights)
+    with pytest.raises(ValueError, match="label config key 'poisson_depth' needs an integer"):
+        OccConfig.from_dict({**doc, "poisson_depth": 10.0})
+    with pytest.raises(ValueError, match="min_cells"):
+        OccConfig.from_dict({**doc, "heights": {"min_cells": "many"}})
+    with pytest.raises(ValueError, match="unknown label config keys"):
+        OccConfig.from_dict({**doc, "poisson_dpeth": 10})
+    with pytest.raises(ValueError, match="disagrees"):
+        OccConfig.from_dict({**doc, "grid": {**doc["grid"], "shape": [1, 1, 1]}})

@@ -1,6 +1,7 @@
 """Parsing, dotted overrides and dict round trips for the frozen configuration dataclasses.
 
-One rule set for every configuration (:mod:`model.config`, :mod:`model.train.train_config`):
+One rule set for every configuration (:mod:`model.config`, :mod:`model.train.train_config`,
+:mod:`labels.config` and the label build's extras):
 
 * ``int``: an int, or a string of one (``"3"``, ``" -1 "``, ``"3_000"``); floats, non-integral
   strings (``"3.5"``, ``"3.0"``) and booleans are refused.
