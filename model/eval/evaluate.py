@@ -39,11 +39,11 @@ from tqdm import tqdm
 
 from datatools.classes import OCC_NOISE
 from datatools.errors import DataError
+from datatools.grid import GridSpec
 from datatools.supervision import OCC_UNKNOWN
 from model.config import GaussianADConfig, config_from_dict
-from model.data.batch import Batch
 from model.data.loader import DataSource
-from model.data.packed import pack_samples
+from model.data.packed import PackedBatch, pack_samples
 from model.eval.metrics.baselines import TrainingPriors, constant_velocity_plan, fit_training_priors
 from model.eval.metrics.detection import (
     DetectionPrediction,
@@ -57,9 +57,11 @@ from model.eval.metrics.occupancy import OccupancyAccumulator, OccupancyResult
 from model.eval.metrics.planning import BevGrid, PlanningAccumulator, PlanningResult, future_obstacles
 from model.losses.label_pool import pool_factor
 from model.nn.gaussianad import build_model
+from model.nn.output import ModelOutput
 from model.nn.temporal import TemporalState
 from model.train.checkpoint import load_checkpoint
 from shards.reader import open_shards
+from shards.sample import ShardSample
 
 __all__ = ["EvalConfig", "EvalReport", "BaselineReport", "evaluate", "format_table", "upsample_labels",
            "write_report", "training_split_source"]
@@ -227,97 +229,112 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
                         cfg.data.description, kind="grid_mismatch")
     image_size = tuple(model_cfg.model.image_size)
 
-    planning, occ_all, occ_cam = PlanningAccumulator(bev=BevGrid.from_grid(label_grid)), OccupancyAccumulator(), \
-        OccupancyAccumulator()
-    forecast, map_acc = ForecastAccumulator(), MapAPAccumulator()
-    det_pred: dict[str, DetectionPrediction] = {}
-    det_gt: dict[str, DetectionPrediction] = {}
-    det_pts: dict[str, np.ndarray] = {}
-    counts = dict.fromkeys(("planning", "collision", "occupancy", "camera_mask", "future_occupancy", "detection",
-                            "map"), 0)
+    scores = _ModelScores(label_grid)
     base = None
     if cfg.baseline_data is not None:
-        base = _Baselines(fit_training_priors(open_shards(list(cfg.baseline_data.urls))), planning.bev)
+        base = _Baselines(fit_training_priors(open_shards(list(cfg.baseline_data.urls))), scores.planning.bev)
     state: Optional[TemporalState] = None
     n = 0
-    bar = tqdm(desc="eval", unit="sample", disable=not cfg.progress)
-    with torch.no_grad():
+    with torch.no_grad(), tqdm(desc="eval", unit="sample", disable=not cfg.progress) as bar:
         for sample in open_shards(list(cfg.data.urls)):
             if cfg.max_samples is not None and n >= cfg.max_samples:
                 break
             packed = pack_samples([sample], image_size, None, sequential=sequential, grid=label_grid)
-            batch: Batch = packed.to(device)
-            out = model(batch, state if sequential else None)
+            out = model(packed.to(device), state if sequential else None)
             state = out.state
-            sup = sample.supervision
-            token = sample.meta.token
             n += 1
             bar.update(1)
-
-            if sup.planning:
-                counts["planning"] += 1
-                obstacles = None
-                if sup.motion and sample.agents is not None:
-                    counts["collision"] += 1
-                    ag = sample.agents
-                    obstacles = future_obstacles(ag.boxes, ag.det_label, ag.future, ag.future_valid.astype(bool),
-                                                 planning.bev)
-                planning.add(out.waypoints[0].cpu().numpy(), packed.ego_future[0].numpy(),
-                             packed.ego_future_mask[0].numpy(), obstacles)
-                if base is not None:
-                    base.add_plan(sample, obstacles)
-            if sup.occupancy:
-                counts["occupancy"] += 1
-                pred = upsample_labels(out.occupancy[0].cpu().numpy(), label_grid.shape)
-                gt = packed.occ_semantics[0].numpy()
-                occ_all.add(pred, gt)
-                if sup.mask_camera:
-                    counts["camera_mask"] += 1
-                    occ_cam.add(pred, gt, packed.mask_camera[0].numpy())
-                if base is not None:
-                    base.add_occupancy(gt, packed.mask_camera[0].numpy() if sup.mask_camera else None)
-            if sup.future_occupancy and base is not None:
-                base.add_forecast(packed.occ_semantics[0].numpy() if sup.occupancy else None,
-                                  packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
-            if sup.future_occupancy and out.future_occupancy is not None:
-                counts["future_occupancy"] += 1
-                fut = upsample_labels(out.future_occupancy[0].cpu().numpy(), label_grid.shape)
-                forecast.add(fut, packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
-            if sup.detection:
-                counts["detection"] += 1
-                b = out.boxes
-                det_pred[token] = DetectionPrediction(b.boxes[0].cpu().numpy(), b.velocity[0].cpu().numpy(),
-                                                      b.labels[0].cpu().numpy(), b.scores[0].cpu().numpy())
-                ag = sample.agents
-                det_gt[token] = DetectionPrediction(ag.boxes, np.nan_to_num(ag.velocity), ag.det_label,
-                                                    np.ones(len(ag.det_label)))
-                det_pts[token] = ag.num_lidar_pts
+            obstacles = _obstacles(sample, scores.planning.bev)
+            scores.add(sample, packed, out, obstacles)
+            if base is not None:
+                base.add(sample, packed, obstacles)
             if n <= cfg.render:
                 _render(cfg, sample, packed, out, label_grid, n)
-            if sup.map and sample.map is not None:
-                counts["map"] += 1
-                m = out.map_elements
-                map_acc.add(m.polylines[0].cpu().numpy(), m.labels[0].cpu().numpy(), m.scores[0].cpu().numpy(),
-                            sample.map.polylines, sample.map.labels)
-    bar.close()
     if n == 0:
         raise DataError("no sample to evaluate", cfg.data.description, kind="missing_shards")
-    detection = None
-    if det_pred:
-        if cfg.dataroot is not None:
-            # The devkit prints and draws progress bars while it loads; keep the report clean.
-            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-                detection = evaluate_detection_with_dataroot(det_pred, cfg.dataroot, _version(cfg))
-        else:
-            detection = evaluate_detection_from_arrays(det_pred, det_gt, det_pts)
-    return EvalReport(
-        checkpoint=str(cfg.checkpoint), step=ck.step, num_samples=n,
-        planning=planning.result() if counts["planning"] else None,
-        occupancy_all=occ_all.result() if counts["occupancy"] else None,
-        occupancy_camera=occ_cam.result() if counts["camera_mask"] else None,
-        forecasting=forecast.result() if counts["future_occupancy"] else None,
-        detection=detection, map=map_acc.result() if counts["map"] else None, counts=counts,
-        baselines=base.result(cfg.baseline_data.description) if base is not None else None)
+    return scores.report(cfg, ck.step, n, base.result(cfg.baseline_data.description) if base is not None else None)
+
+
+def _obstacles(sample: ShardSample, bev: BevGrid) -> Optional[np.ndarray]:
+    """The future occupancy of the sample's agents on the planning BEV grid, for the collision rate
+    (None unless the sample has both planning and motion labels)."""
+    sup = sample.supervision
+    ag = sample.agents
+    if not (sup.planning and sup.motion and ag is not None):
+        return None
+    return future_obstacles(ag.boxes, ag.det_label, ag.future, ag.future_valid.astype(bool), bev)
+
+
+class _ModelScores:
+    """The model's metric accumulators over the evaluated samples, each fed the samples that have
+    its labels, and the counts of those samples (see :class:`EvalReport`)."""
+
+    def __init__(self, label_grid: GridSpec) -> None:
+        self.grid = label_grid
+        self.planning = PlanningAccumulator(bev=BevGrid.from_grid(label_grid))
+        self.occ_all, self.occ_cam = OccupancyAccumulator(), OccupancyAccumulator()
+        self.forecast, self.map = ForecastAccumulator(), MapAPAccumulator()
+        self.det_pred: dict[str, DetectionPrediction] = {}
+        self.det_gt: dict[str, DetectionPrediction] = {}
+        self.det_pts: dict[str, np.ndarray] = {}
+        self.counts = dict.fromkeys(("planning", "collision", "occupancy", "camera_mask", "future_occupancy",
+                                     "detection", "map"), 0)
+
+    def add(self, sample: ShardSample, packed: PackedBatch, out: ModelOutput, obstacles: Optional[np.ndarray]) -> None:
+        """One sample (batch of one): its packed labels and the model's output on it."""
+        sup, counts, token = sample.supervision, self.counts, sample.meta.token
+        if sup.planning:
+            counts["planning"] += 1
+            counts["collision"] += obstacles is not None
+            self.planning.add(out.waypoints[0].cpu().numpy(), packed.ego_future[0].numpy(),
+                              packed.ego_future_mask[0].numpy(), obstacles)
+        if sup.occupancy:
+            counts["occupancy"] += 1
+            pred = upsample_labels(out.occupancy[0].cpu().numpy(), self.grid.shape)
+            gt = packed.occ_semantics[0].numpy()
+            self.occ_all.add(pred, gt)
+            if sup.mask_camera:
+                counts["camera_mask"] += 1
+                self.occ_cam.add(pred, gt, packed.mask_camera[0].numpy())
+        if sup.future_occupancy and out.future_occupancy is not None:
+            counts["future_occupancy"] += 1
+            fut = upsample_labels(out.future_occupancy[0].cpu().numpy(), self.grid.shape)
+            self.forecast.add(fut, packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
+        if sup.detection:
+            counts["detection"] += 1
+            b, ag = out.boxes, sample.agents
+            self.det_pred[token] = DetectionPrediction(b.boxes[0].cpu().numpy(), b.velocity[0].cpu().numpy(),
+                                                       b.labels[0].cpu().numpy(), b.scores[0].cpu().numpy())
+            self.det_gt[token] = DetectionPrediction(ag.boxes, np.nan_to_num(ag.velocity), ag.det_label,
+                                                     np.ones(len(ag.det_label)))
+            self.det_pts[token] = ag.num_lidar_pts
+        if sup.map and sample.map is not None:
+            counts["map"] += 1
+            m = out.map_elements
+            self.map.add(m.polylines[0].cpu().numpy(), m.labels[0].cpu().numpy(), m.scores[0].cpu().numpy(),
+                         sample.map.polylines, sample.map.labels)
+
+    def _detection(self, cfg: EvalConfig) -> Optional[DetectionResult]:
+        """The devkit's detection metrics: against the dataroot's annotations when there is one, else
+        against the shards' boxes."""
+        if not self.det_pred:
+            return None
+        if cfg.dataroot is None:
+            return evaluate_detection_from_arrays(self.det_pred, self.det_gt, self.det_pts)
+        # The devkit prints and draws progress bars while it loads; keep the report clean.
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            return evaluate_detection_with_dataroot(self.det_pred, cfg.dataroot, _version(cfg))
+
+    def report(self, cfg: EvalConfig, step: int, num_samples: int, baselines: Optional[BaselineReport]) -> EvalReport:
+        counts = self.counts
+        return EvalReport(
+            checkpoint=str(cfg.checkpoint), step=step, num_samples=num_samples,
+            planning=self.planning.result() if counts["planning"] else None,
+            occupancy_all=self.occ_all.result() if counts["occupancy"] else None,
+            occupancy_camera=self.occ_cam.result() if counts["camera_mask"] else None,
+            forecasting=self.forecast.result() if counts["future_occupancy"] else None,
+            detection=self._detection(cfg), map=self.map.result() if counts["map"] else None, counts=counts,
+            baselines=baselines)
 
 
 class _Baselines:
@@ -330,7 +347,19 @@ class _Baselines:
         self.fc_prior, self.fc_copy = ForecastAccumulator(), ForecastAccumulator()
         self.plan_mean, self.plan_cv = PlanningAccumulator(bev=bev), PlanningAccumulator(bev=bev)
 
-    def add_occupancy(self, gt: np.ndarray, mask: Optional[np.ndarray]) -> None:
+    def add(self, sample: ShardSample, packed: PackedBatch, obstacles: Optional[np.ndarray]) -> None:
+        """One evaluated sample: each baseline scores the labels the sample has."""
+        sup = sample.supervision
+        if sup.planning:
+            self._add_plan(sample, obstacles)
+        if sup.occupancy:
+            self._add_occupancy(packed.occ_semantics[0].numpy(),
+                                packed.mask_camera[0].numpy() if sup.mask_camera else None)
+        if sup.future_occupancy:
+            self._add_forecast(packed.occ_semantics[0].numpy() if sup.occupancy else None,
+                               packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
+
+    def _add_occupancy(self, gt: np.ndarray, mask: Optional[np.ndarray]) -> None:
         prior = self.priors.occupancy
         if prior is None:
             return
@@ -341,7 +370,7 @@ class _Baselines:
             self.occ_cam.add(prior.labels, gt, mask)
             self.n_cam += 1
 
-    def add_forecast(self, present: Optional[np.ndarray], future: np.ndarray, valid: np.ndarray) -> None:
+    def _add_forecast(self, present: Optional[np.ndarray], future: np.ndarray, valid: np.ndarray) -> None:
         prior = self.priors.occupancy
         if prior is not None:
             _check_prior_shape(prior.labels, future[0])
@@ -352,7 +381,7 @@ class _Baselines:
             self.fc_copy.add(np.broadcast_to(paste, future.shape), future, valid)
             self.n_copy += 1
 
-    def add_plan(self, sample, obstacles: Optional[np.ndarray]) -> None:
+    def _add_plan(self, sample: ShardSample, obstacles: Optional[np.ndarray]) -> None:
         ego = sample.ego
         valid = ego.ego_future_valid.astype(bool)
         self.n_plan += 1
@@ -402,7 +431,8 @@ def training_split_source(data: DataSource, split: str = "train") -> Optional[Da
     return None
 
 
-def _render(cfg: EvalConfig, sample, packed, out, grid, index: int) -> Path:
+def _render(cfg: EvalConfig, sample: ShardSample, packed: PackedBatch, out: ModelOutput, grid: GridSpec,
+            index: int) -> Path:
     """One prediction-versus-truth picture (``datatools.viz.compare``), captioned with its own metrics."""
     from datatools.viz.compare import PredictionPair, render_prediction
     from datatools.viz.image_io import write_png
@@ -456,21 +486,22 @@ def _f(x: Optional[float], scale: float = 1.0, digits: int = 2) -> str:
 _BELOW = "  << not above the prior"
 
 
-def _plan_rows(p: PlanningResult, name: str, flag: str = "") -> list[str]:
+def _rows(name: str, tables: tuple, columns: tuple[str, ...], flag: str = "") -> list[str]:
+    """A result's block of the table: its name, then one line per ``(label, {column: value}, scale)``."""
     lines = [f"  {name}{flag}"]
-    for label, table, scale in (("L2 (m) prefix_mean", p.l2_prefix_mean, 1.0),
-                                ("L2 (m) at_time", p.l2_at_time, 1.0),
-                                ("collision (%) prefix_mean", p.collision_prefix_mean, 100.0),
-                                ("collision (%) at_time", p.collision_at_time, 100.0)):
-        lines.append(f"    {label:<24}" + "".join(f"{_f(table[k], scale):>8}" for k in ("1s", "2s", "3s", "avg")))
+    for label, table, scale in tables:
+        lines.append(f"    {label:<24}" + "".join(f"{_f(table[k], scale):>8}" for k in columns))
     return lines
+
+
+def _plan_rows(p: PlanningResult, name: str, flag: str = "") -> list[str]:
+    return _rows(name, (("L2 (m) prefix_mean", p.l2_prefix_mean, 1.0), ("L2 (m) at_time", p.l2_at_time, 1.0),
+                        ("collision (%) prefix_mean", p.collision_prefix_mean, 100.0),
+                        ("collision (%) at_time", p.collision_at_time, 100.0)), ("1s", "2s", "3s", "avg"), flag)
 
 
 def _forecast_rows(fc: ForecastResult, name: str, flag: str = "") -> list[str]:
-    lines = [f"  {name}{flag}"]
-    for label, table in (("mIoU (%)", fc.miou), ("IoU (%)", fc.iou)):
-        lines.append(f"    {label:<24}" + "".join(f"{_f(table[k], 100.0):>8}" for k in ("1s", "2s", "3s", "mean")))
-    return lines
+    return _rows(name, (("mIoU (%)", fc.miou, 100.0), ("IoU (%)", fc.iou, 100.0)), ("1s", "2s", "3s", "mean"), flag)
 
 
 def _not_above(model: Optional[float], prior: Optional[float], lower_is_better: bool = False) -> bool:
