@@ -21,7 +21,7 @@ with a category outside the class table are named once per instance (see :class:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -211,134 +211,245 @@ def aggregate_scene(src: NuScenesSource, scene: SceneRecord, config: OccConfig) 
     Raises:
         DataError: only when the scene's records themselves cannot be read (no keyframes).
     """
-    problems: list[Problem] = []
     keyframes = src.keyframes(scene)
     if not keyframes:
         raise DataError("scene has no samples", None, scene.name, kind="empty_scene")
     kf_boxes = [keyframe_boxes(src, kf) for kf in keyframes]
     by_token = {kb.keyframe.lidar.token: i for i, kb in enumerate(kf_boxes)}
     sweeps = src.sweeps(scene)
-    scene_from_global = keyframes[0].ego_from_global
-    half = np.asarray(config.ego_half_extent)
+    parts = _SceneParts(keyframes[0].ego_from_global,
+                        has_lidarseg=any(kb.keyframe.lidarseg_path is not None for kb in kf_boxes))
 
+    prev_kf: KeyframeBoxes | None = None
+    for j, sweep in enumerate(sweeps):
+        kf_index = by_token.get(sweep.token)
+        boxes = _scan_boxes(src, sweep, kf_index, kf_boxes, prev_kf, config)
+        _add_scan(parts, src, j, sweep, boxes, kf_index, kf_boxes, config)
+        if kf_index is not None:
+            prev_kf = kf_boxes[kf_index]
+
+    heights = _scene_heights(sweeps, parts.cells, config)
+    corrected = _apply_heights(parts, kf_boxes, heights)
+    categories = _categories(kf_boxes)
+    objects = _object_clouds(parts, categories, corrected)
+    problems = parts.problems + _box_problems(corrected, objects, categories)
+    if len(keyframes) == 1 and parts.num_scans <= 1:
+        problems.append(Problem("single_keyframe_scene", "scene has one keyframe and no sweeps: labels come "
+                                "from that one scan, without temporal aggregation", None, keyframes[0].token,
+                                "noted"))
+    return parts.finish(scene, objects, corrected, heights, problems, num_scans_total=len(sweeps))
+
+
+@dataclass
+class _SceneParts:
+    """The per-scan pieces of one scene, in scan order, until :meth:`finish` concatenates them.
+
+    Attributes:
+        scene_from_global: ``(4, 4)`` float64, the scene frame (ego frame of the first keyframe).
+        has_lidarseg: at least one keyframe of the scene has a lidarseg record.
+        static: per usable scan, ``(n, 3)`` float32 static points, scene frame, metres.
+        static_scan: per usable scan, ``(n,)`` int32 index of that scan in ``origins``.
+        origins: per usable scan, ``(3,)`` float32 sensor position, scene frame, metres.
+        origin_sweep: per usable scan, its index among the scene's scans.
+        cells: per scan (usable or not, ``None`` when unreadable), the ground cells of its static points.
+        labelled: per labelled keyframe scan, ``(l, 3)`` float32 static points, scene frame, metres.
+        labelled_sweep: per labelled keyframe scan, its index among the scene's scans.
+        classes: per labelled keyframe scan, ``(l,)`` uint8 occupancy id of each point.
+        labelled_keyframe: per labelled keyframe scan, ``(l,)`` int32 keyframe index.
+        obj_points: instance token -> its ``(m, 3)`` float32 box-frame points of every scan.
+        obj_origins: instance token -> its ``(m, 3)`` float32 box-frame sensor positions of every scan.
+        num_scans: scans read successfully.
+        problems: what went wrong while reading, in scan order.
+    """
+
+    scene_from_global: np.ndarray
+    has_lidarseg: bool
+    static: list[np.ndarray] = field(default_factory=list)
+    static_scan: list[np.ndarray] = field(default_factory=list)
+    origins: list[np.ndarray] = field(default_factory=list)
+    origin_sweep: list[int] = field(default_factory=list)
+    cells: list[GroundCells | None] = field(default_factory=list)
+    labelled: list[np.ndarray] = field(default_factory=list)
+    labelled_sweep: list[int] = field(default_factory=list)
+    classes: list[np.ndarray] = field(default_factory=list)
+    labelled_keyframe: list[np.ndarray] = field(default_factory=list)
+    obj_points: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    obj_origins: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    num_scans: int = 0
+    problems: list[Problem] = field(default_factory=list)
+
+    def add_skipped(self, err: DataError, sample: str) -> None:
+        """An unreadable scan: named as a problem, no ground cells."""
+        self.problems.append(Problem.from_error(err, "skipped_sweep", sample))
+        self.cells.append(None)
+
+    def add_static(self, j: int, sweep: LidarSweep, points: np.ndarray, config: OccConfig) -> np.ndarray:
+        """Add scan ``j``'s static points (``(n, 3)`` float64, global frame, metres) and its sensor position.
+
+        Returns:
+            ``(n, 3)`` float32 the same points in the scene frame.
+        """
+        self.num_scans += 1
+        self.cells.append(ground_cells(points, sweep.global_from_ego, config.heights))
+        scene_points = transform_points(self.scene_from_global, points).astype(np.float32)
+        sensor = sweep.global_from_lidar[:3, 3]
+        self.static.append(scene_points)
+        self.static_scan.append(np.full(len(scene_points), len(self.origins), np.int32))
+        self.origins.append(transform_points(self.scene_from_global, sensor[None])[0].astype(np.float32))
+        self.origin_sweep.append(j)
+        return scene_points
+
+    def add_objects(self, points: np.ndarray, owner: np.ndarray, boxes: Boxes3D, sensor: np.ndarray) -> None:
+        """Add one scan's box points to their instances' clouds, in each box's frame.
+
+        Args:
+            points: ``(n, 3)`` float64 the scan's points, global frame, metres.
+            owner: ``(n,)`` int64 index in ``boxes`` of the box holding each point, -1 for none.
+            boxes: the scan's global-frame boxes.
+            sensor: ``(3,)`` float64 the sensor position, global frame, metres.
+        """
+        idx = np.flatnonzero(owner >= 0)
+        if not len(idx):
+            return
+        order = idx[np.argsort(owner[idx], kind="stable")]
+        bounds = np.flatnonzero(np.diff(owner[order])) + 1
+        for group in np.split(order, bounds):
+            b = int(owner[group[0]])
+            inst = str(boxes.instance[b])
+            local = _to_box_frame(points[group], boxes.center[b], float(boxes.yaw[b])).astype(np.float32)
+            eye = _to_box_frame(sensor[None], boxes.center[b], float(boxes.yaw[b])).astype(np.float32)
+            self.obj_points.setdefault(inst, []).append(local)
+            self.obj_origins.setdefault(inst, []).append(np.broadcast_to(eye, local.shape))
+
+    def add_labelled(self, j: int, kf_index: int, points: np.ndarray, classes: np.ndarray) -> None:
+        """Add keyframe scan ``j``'s static points (``(l, 3)`` float32, scene frame) with their
+        ``(l,)`` uint8 occupancy ids."""
+        self.labelled.append(points)
+        self.labelled_sweep.append(j)
+        self.classes.append(classes)
+        self.labelled_keyframe.append(np.full(len(points), kf_index, np.int32))
+
+    def finish(self, scene: SceneRecord, objects: dict, keyframes: list[KeyframeBoxes], heights: SceneHeights,
+               problems: list[Problem], num_scans_total: int) -> SceneAggregate:
+        """Concatenate the per-scan pieces into the scene's :class:`SceneAggregate`."""
+        return SceneAggregate(
+            scene=scene, scene_from_global=self.scene_from_global,
+            static_points=_concat(self.static, (0, 3), np.float32),
+            static_scan=_concat(self.static_scan, (0,), np.int32),
+            scan_origins=np.asarray(self.origins, np.float32).reshape(-1, 3),
+            labelled_points=_concat(self.labelled, (0, 3), np.float32),
+            labelled_classes=_concat(self.classes, (0,), np.uint8),
+            labelled_keyframe=_concat(self.labelled_keyframe, (0,), np.int32),
+            objects=objects, keyframes=tuple(keyframes), num_scans=self.num_scans,
+            num_scans_total=num_scans_total, has_lidarseg=self.has_lidarseg, problems=tuple(problems),
+            heights=heights)
+
+
+def _concat(parts: list[np.ndarray], shape: tuple, dtype: type) -> np.ndarray:
+    """``parts`` concatenated along the first axis as ``dtype``, or an empty ``shape`` array when none."""
+    return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(shape, dtype)
+
+
+def _scan_boxes(src: NuScenesSource, sweep: LidarSweep, kf_index: int | None, kf_boxes: list[KeyframeBoxes],
+                prev_kf: KeyframeBoxes | None, config: OccConfig) -> Boxes3D:
+    """The global-frame boxes of one scan: annotated at a keyframe, moved on along their velocity
+    after the scene's last keyframe, interpolated (:func:`_sweep_boxes`) at the sweeps between."""
+    if kf_index is not None:
+        return kf_boxes[kf_index].boxes
+    last = kf_boxes[-1]
+    if sweep.timestamp > last.keyframe.lidar.timestamp:
+        return _shifted(last.boxes, (sweep.timestamp - last.keyframe.lidar.timestamp) * 1e-6)
+    nxt = next((kb for kb in kf_boxes if kb.keyframe.token == sweep.sample_token), None)
+    return _sweep_boxes(src, sweep, prev_kf, nxt, config)
+
+
+def _add_scan(parts: _SceneParts, src: NuScenesSource, j: int, sweep: LidarSweep, boxes: Boxes3D,
+              kf_index: int | None, kf_boxes: list[KeyframeBoxes], config: OccConfig) -> None:
+    """Read scan ``j`` of the scene, drop the ego cube, cut out its boxes and add the pieces to ``parts``.
+
+    An unreadable scan is named and skipped; a keyframe scan also gives labelled points.
+    """
+    keyframe = kf_boxes[kf_index].keyframe if kf_index is not None else None
+    try:
+        raw = src.load_points(sweep, "lidar")
+    except DataError as err:
+        parts.add_skipped(err, keyframe.token if keyframe is not None else sweep.sample_token)
+        return
+    keep = _outside_ego(raw, config)
+    points = transform_points(sweep.global_from_lidar, raw[keep, :3])
+    owner = _box_owner(points, boxes, config)
+    static = owner < 0
+    scene_points = parts.add_static(j, sweep, points[static], config)
+    parts.add_objects(points, owner, boxes, sweep.global_from_lidar[:3, 3])
+    if keyframe is not None:
+        classes = _keyframe_classes(src, keyframe, len(raw), parts.has_lidarseg, parts.problems)
+        if classes is not None:
+            parts.add_labelled(j, kf_index, scene_points, classes[keep][static])
+
+
+def _outside_ego(raw: np.ndarray, config: OccConfig) -> np.ndarray:
+    """``(N,)`` bool: the points of a ``(N, >=3)`` LiDAR-frame scan outside the ego cube
+    (``ego_half_extent`` metres around the sensor)."""
+    return np.any(np.abs(raw[:, :3]) > np.asarray(config.ego_half_extent), axis=1)
+
+
+def _box_owner(points: np.ndarray, boxes: Boxes3D, config: OccConfig) -> np.ndarray:
+    """``(N,)`` int64 index of the enlarged box holding each of ``(N, 3)`` points, -1 for none.
+
+    Points and boxes share a frame (global here).
+    """
+    if not len(boxes):
+        return np.full(len(points), -1, np.int64)
+    center, size = enlarged_boxes(boxes, config)
+    return points_in_boxes(points, center, size, boxes.yaw)
+
+
+def _scene_heights(sweeps: list[LidarSweep], cells: list[GroundCells | None], config: OccConfig) -> SceneHeights:
+    """The height correction of every scan: recovered from the ground in the default mode, none in
+    ``faithful`` mode or when recovery is switched off."""
+    times = np.array([sw.timestamp for sw in sweeps], np.int64)
+    if config.mode == "default" and config.heights.recover:
+        poses = np.array([sw.global_from_ego for sw in sweeps]).reshape(-1, 4, 4)
+        return recover_heights(poses, times, cells, config.heights)
+    return SceneHeights.identity(times)
+
+
+def _apply_heights(parts: _SceneParts, kf_boxes: list[KeyframeBoxes], heights: SceneHeights) -> list[KeyframeBoxes]:
+    """Move every scan's static points and sensor position by its height correction (in place) and
+    return the keyframes with corrected poses and boxes.
+
+    A global height step is a shift along the global z axis, expressed in the scene frame. The first
+    scan is the first keyframe, whose correction is 0: the scene frame does not move.
+    """
+    up = parts.scene_from_global[:3, 2].astype(np.float32)
+    for points, index in ((parts.static, parts.origin_sweep), (parts.labelled, parts.labelled_sweep)):
+        for i, j in enumerate(index):
+            if heights.dz[j] != 0.0:
+                points[i] = points[i] + np.float32(heights.dz[j]) * up
+    parts.origins = [o + np.float32(heights.dz[j]) * up for o, j in zip(parts.origins, parts.origin_sweep)]
+    return [KeyframeBoxes(heights.keyframe(kb.keyframe), heights.boxes(kb.boxes, kb.keyframe.lidar.timestamp),
+                          kb.category) for kb in kf_boxes]
+
+
+def _categories(kf_boxes: list[KeyframeBoxes]) -> dict[str, str]:
+    """Instance token -> category name, from the instance's first keyframe box."""
     categories: dict[str, str] = {}
     for kb in kf_boxes:
         for inst, cat in zip(kb.boxes.instance, kb.category):
             categories.setdefault(inst, cat)
+    return categories
 
-    static_parts: list[np.ndarray] = []
-    scan_parts: list[np.ndarray] = []
-    scan_origins: list[np.ndarray] = []
-    labelled_parts: list[np.ndarray] = []
-    labelled_sweep: list[int] = []  # sweep index of each labelled part
-    origin_sweep: list[int] = []  # sweep index of each usable scan
-    cells: list[GroundCells | None] = []
-    class_parts: list[np.ndarray] = []
-    kf_parts: list[np.ndarray] = []
-    obj_points: dict[str, list[np.ndarray]] = {}
-    obj_origins: dict[str, list[np.ndarray]] = {}
-    has_lidarseg = any(kb.keyframe.lidarseg_path is not None for kb in kf_boxes)
-    num_scans = 0
-    prev_kf: KeyframeBoxes | None = None
-    last_kf = kf_boxes[-1]
-    for j, sweep in enumerate(sweeps):
-        kf_index = by_token.get(sweep.token)
-        if kf_index is not None:
-            current = kf_boxes[kf_index]
-            boxes = current.boxes
-        elif sweep.timestamp > last_kf.keyframe.lidar.timestamp:  # after the scene's last keyframe
-            boxes = _shifted(last_kf.boxes, (sweep.timestamp - last_kf.keyframe.lidar.timestamp) * 1e-6)
-        else:
-            nxt = next((kb for kb in kf_boxes if kb.keyframe.token == sweep.sample_token), None)
-            boxes = _sweep_boxes(src, sweep, prev_kf, nxt, config)
-        sample = kf_boxes[kf_index].keyframe.token if kf_index is not None else sweep.sample_token
-        try:
-            raw = src.load_points(sweep, "lidar")
-        except DataError as err:
-            problems.append(Problem.from_error(err, "skipped_sweep", sample))
-            cells.append(None)
-            if kf_index is not None:
-                prev_kf = kf_boxes[kf_index]
-            continue
-        num_scans += 1
-        keep = np.any(np.abs(raw[:, :3]) > half, axis=1)
-        pts = transform_points(sweep.global_from_lidar, raw[keep, :3])
-        sensor = sweep.global_from_lidar[:3, 3]
-        if len(boxes):
-            center, size = enlarged_boxes(boxes, config)
-            owner = points_in_boxes(pts, center, size, boxes.yaw)
-        else:
-            owner = np.full(len(pts), -1, np.int64)
-        static = owner < 0
-        cells.append(ground_cells(pts[static], sweep.global_from_ego, config.heights))
-        static_scene = transform_points(scene_from_global, pts[static]).astype(np.float32)
-        static_parts.append(static_scene)
-        scan_parts.append(np.full(len(static_scene), len(scan_origins), np.int32))
-        scan_origins.append(transform_points(scene_from_global, sensor[None])[0].astype(np.float32))
-        origin_sweep.append(j)
-        if (~static).any():
-            idx = np.flatnonzero(~static)
-            order = idx[np.argsort(owner[idx], kind="stable")]
-            bounds = np.flatnonzero(np.diff(owner[order])) + 1
-            for group in np.split(order, bounds):
-                b = int(owner[group[0]])
-                inst = str(boxes.instance[b])
-                local = _to_box_frame(pts[group], boxes.center[b], float(boxes.yaw[b])).astype(np.float32)
-                eye = _to_box_frame(sensor[None], boxes.center[b], float(boxes.yaw[b])).astype(np.float32)
-                obj_points.setdefault(inst, []).append(local)
-                obj_origins.setdefault(inst, []).append(np.broadcast_to(eye, local.shape))
-        if kf_index is not None:
-            kf = kf_boxes[kf_index].keyframe
-            classes = _keyframe_classes(src, kf, len(raw), has_lidarseg, problems)
-            if classes is not None:
-                labelled_parts.append(static_scene)
-                labelled_sweep.append(j)
-                class_parts.append(classes[keep][static])
-                kf_parts.append(np.full(len(static_scene), kf_index, np.int32))
-            prev_kf = kf_boxes[kf_index]
 
-    poses = np.array([sw.global_from_ego for sw in sweeps]).reshape(-1, 4, 4)
-    times = np.array([sw.timestamp for sw in sweeps], np.int64)
-    if config.mode == "default" and config.heights.recover:
-        heights = recover_heights(poses, times, cells, config.heights)
-    else:
-        heights = SceneHeights.identity(times)
-    # A global height step is a shift along the global z axis, expressed in the scene frame. The
-    # first scan is the first keyframe, whose correction is 0: the scene frame does not move.
-    up = scene_from_global[:3, 2].astype(np.float32)
-    for parts, index in ((static_parts, origin_sweep), (labelled_parts, labelled_sweep)):
-        for i, j in enumerate(index):
-            if heights.dz[j] != 0.0:
-                parts[i] = parts[i] + np.float32(heights.dz[j]) * up
-    scan_origins = [o + np.float32(heights.dz[j]) * up for o, j in zip(scan_origins, origin_sweep)]
-    kf_boxes = [KeyframeBoxes(heights.keyframe(kb.keyframe), heights.boxes(kb.boxes, kb.keyframe.lidar.timestamp),
-                              kb.category) for kb in kf_boxes]
-
+def _object_clouds(parts: _SceneParts, categories: dict[str, str],
+                   kf_boxes: list[KeyframeBoxes]) -> dict[str, ObjectCloud]:
+    """One :class:`ObjectCloud` per instance with points, in sorted instance order."""
     objects = {}
-    for inst in sorted(obj_points):
+    for inst in sorted(parts.obj_points):
         cat = categories.get(inst, "")
         label = _instance_label(inst, cat, kf_boxes)
-        objects[inst] = ObjectCloud(inst, cat, label, np.concatenate(obj_points[inst]),
-                                    np.ascontiguousarray(np.concatenate(obj_origins[inst])))
-    problems.extend(_box_problems(kf_boxes, objects, categories))
-    if len(keyframes) == 1 and num_scans <= 1:
-        problems.append(Problem("single_keyframe_scene", "scene has one keyframe and no sweeps: labels come "
-                                "from that one scan, without temporal aggregation", None, keyframes[0].token,
-                                "noted"))
-
-    def cat(parts: list[np.ndarray], shape: tuple, dtype) -> np.ndarray:
-        return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(shape, dtype)
-
-    return SceneAggregate(
-        scene=scene, scene_from_global=scene_from_global,
-        static_points=cat(static_parts, (0, 3), np.float32),
-        static_scan=cat(scan_parts, (0,), np.int32),
-        scan_origins=np.asarray(scan_origins, np.float32).reshape(-1, 3),
-        labelled_points=cat(labelled_parts, (0, 3), np.float32),
-        labelled_classes=cat(class_parts, (0,), np.uint8),
-        labelled_keyframe=cat(kf_parts, (0,), np.int32),
-        objects=objects, keyframes=tuple(kf_boxes), num_scans=num_scans, num_scans_total=len(sweeps),
-        has_lidarseg=has_lidarseg, problems=tuple(problems), heights=heights)
+        objects[inst] = ObjectCloud(inst, cat, label, np.concatenate(parts.obj_points[inst]),
+                                    np.ascontiguousarray(np.concatenate(parts.obj_origins[inst])))
+    return objects
 
 
 def _keyframe_classes(src: NuScenesSource, kf: Keyframe, num_points: int, scene_has_lidarseg: bool,
