@@ -167,6 +167,7 @@ def _shifted(boxes: Boxes3D, dt_s: float) -> Boxes3D:
 
 
 def _concat_boxes(parts: list[Boxes3D]) -> Boxes3D:
+    """The boxes of every part, in order, as one :class:`Boxes3D`."""
     parts = [p for p in parts if len(p)]
     if not parts:
         return Boxes3D.empty()
@@ -446,7 +447,7 @@ def _object_clouds(parts: _SceneParts, categories: dict[str, str],
     objects = {}
     for inst in sorted(parts.obj_points):
         cat = categories.get(inst, "")
-        label = _instance_label(inst, cat, kf_boxes)
+        label = _instance_label(inst, kf_boxes)
         objects[inst] = ObjectCloud(inst, cat, label, np.concatenate(parts.obj_points[inst]),
                                     np.ascontiguousarray(np.concatenate(parts.obj_origins[inst])))
     return objects
@@ -474,7 +475,8 @@ def _keyframe_classes(src: NuScenesSource, kf: Keyframe, num_points: int, scene_
     return lidarseg_to_occ(seg)
 
 
-def _instance_label(inst: str, category: str, kf_boxes: list[KeyframeBoxes]) -> int:
+def _instance_label(inst: str, kf_boxes: list[KeyframeBoxes]) -> int:
+    """The occupancy id of an instance's first box in the scene (0 when it has none)."""
     for kb in kf_boxes:
         hit = np.flatnonzero(kb.boxes.instance == inst)
         if len(hit):
