@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import zlib
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Iterator, Optional, Sequence, Union
 
@@ -30,7 +30,7 @@ from datatools.npz import npz_arrays
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 from shards.manifest import ShardManifest
-from shards.sample import GROUP_TYPES, SampleMeta, ShardSample, SupervisionFlags
+from shards.sample import GROUP_TYPES, Calibration, SampleMeta, ShardSample, SupervisionFlags
 from shards.schema import (
     CAMERA_MEMBERS,
     FLAG_REQUIREMENTS,
@@ -68,13 +68,34 @@ def decode_sample(raw: dict, grid: Optional[GridSpec] = None, check_crc: bool = 
         DataError: unknown schema version (``unknown_schema``), a missing, extra or damaged member,
             or an array that disagrees with the schema (``corrupt_shard``); it names shard and key.
     """
-    key = str(raw.get("__key__", "?"))
     url = str(raw.get("__url__", ""))
+    fail = _Fail(url, str(raw.get("__key__", "?")))
+    meta = _read_meta(raw.get("meta.json"), fail, check_crc)
+    info, flags, listed = _sample_meta(meta, url, fail)
+    present = _check_members(raw, listed, info.schema_version, fail, check_crc)
+    groups = {name: _build_group(name, _load_npz(bytes(raw[name]), name, fail), grid, {}, fail)
+              for name in GROUP_TYPES if name in present}
+    if "calib.npz" not in groups:
+        raise fail("member calib.npz is missing")
+    _check_flags(flags, groups, fail)
+    calib = groups.pop("calib.npz")
+    jpeg = _camera_jpegs(raw, present, info, calib, fail)
+    return ShardSample.from_groups(info, SupervisionFlags.from_tuple(flags), calib, jpeg, groups.values())
 
-    def fail(message: str, kind: str = "corrupt_shard") -> DataError:
-        return DataError(message, url or None, key, kind=kind)
 
-    data = raw.get("meta.json")
+@dataclass(frozen=True)
+class _Fail:
+    """Makes the DataError of a bad sample, naming its shard and key."""
+
+    url: str
+    key: str
+
+    def __call__(self, message: str, kind: str = "corrupt_shard") -> DataError:
+        return DataError(message, self.url or None, self.key, kind=kind)
+
+
+def _read_meta(data: object, fail: _Fail, check_crc: bool) -> dict:
+    """``meta.json`` as a dict, of a schema version this code reads, matching its own CRC-32."""
     if data is None:
         raise fail("sample has no meta.json member")
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -93,18 +114,28 @@ def decode_sample(raw: dict, grid: Optional[GridSpec] = None, check_crc: bool = 
         body = {k: v for k, v in meta.items() if k != "meta_crc32"}
         if f"{zlib.crc32(canonical_json(body)):08x}" != meta.get("meta_crc32"):
             raise fail("meta.json does not match its CRC-32 (damaged)")
+    return meta
+
+
+def _sample_meta(meta: dict, url: str, fail: _Fail) -> tuple[SampleMeta, tuple[bool, ...], dict]:
+    """The sample's identifiers, its supervision flags (``SUPERVISION_FLAGS`` order) and the
+    members ``meta.json`` lists (name -> ``{"bytes", "crc32"}``)."""
     try:
         listed: dict = meta["members"]
         flags = tuple(bool(meta["supervision"][f]) for f in SUPERVISION_FLAGS)
         info = SampleMeta(str(meta["sample_token"]), str(meta["scene"]), str(meta["scene_token"]),
                           str(meta["location"]), int(meta["sample_index"]), int(meta["scene_num_samples"]),
                           int(meta["timestamp"]), str(meta["prev"]), str(meta["next"]), tuple(meta["cameras"]),
-                          int(meta["shard_position"]), bool(meta["shard_last"]), url, int(version))
+                          int(meta["shard_position"]), bool(meta["shard_last"]), url, int(meta["schema_version"]))
     except (KeyError, TypeError, ValueError) as exc:
         raise fail(f"meta.json lacks or mangles a key: {type(exc).__name__} {exc}") from None
-    if info.token != key:
-        raise fail(f"meta.json names sample {info.token!r}, the tar key is {key!r}")
+    if info.token != fail.key:
+        raise fail(f"meta.json names sample {info.token!r}, the tar key is {fail.key!r}")
+    return info, flags, listed
 
+
+def _check_members(raw: dict, listed: dict, version: int, fail: _Fail, check_crc: bool) -> set[str]:
+    """The sample's member names, once each is known to be listed, of the listed size and CRC-32."""
     present = {k for k in raw if not k.startswith("__") and k != "meta.json"}
     for name in sorted(set(listed) - present):
         raise fail(f"member {name} is missing (listed in meta.json)")
@@ -118,38 +149,38 @@ def decode_sample(raw: dict, grid: Optional[GridSpec] = None, check_crc: bool = 
             raise fail(f"member {name} has {len(blob)} bytes, meta.json says {want.get('bytes')}")
         if check_crc and f"{zlib.crc32(blob):08x}" != want.get("crc32"):
             raise fail(f"member {name} does not match its CRC-32 (damaged)")
+    return present
 
-    dims: dict[str, dict[str, int]] = {}
-    groups = {}
-    for name in GROUP_TYPES:
-        if name not in present:
-            continue
-        arrays = _load_npz(bytes(raw[name]), name, fail)
-        groups[name] = _build_group(name, arrays, grid, dims.setdefault(name, {}), fail)
-    if "calib.npz" not in groups:
-        raise fail("member calib.npz is missing")
+
+def _check_flags(flags: tuple[bool, ...], groups: dict, fail: _Fail) -> None:
+    """Every set supervision flag has the arrays it needs (``shards.schema.FLAG_REQUIREMENTS``)."""
     for spec, flag in zip(FLAG_REQUIREMENTS, flags):
         for member, array in spec.needs:
             if flag and (member not in groups or getattr(groups[member], array) is None):
                 raise fail(f"flag {spec.flag} is set but {member}/{array} is absent")
+
+
+def _camera_jpegs(raw: dict, present: set[str], info: SampleMeta, calib: Calibration,
+                  fail: _Fail) -> tuple[Optional[bytes], ...]:
+    """The JPEG bytes per camera (``CAMERA_CHANNELS`` order, None when absent), once the cameras
+    present agree with ``meta.json`` and ``calib.camera_present``."""
     jpeg = tuple(bytes(raw[m]) if m in present else None for m in CAMERA_MEMBERS)
     have = tuple(c for c, j in zip(CAMERA_CHANNELS, jpeg) if j is not None)
-    calib = groups["calib.npz"]
     if have != info.cameras or tuple(c for c, p in zip(CAMERA_CHANNELS, calib.camera_present) if p) != have:
         raise fail(f"cameras {list(have)} disagree with meta.json {list(info.cameras)} or calib.camera_present")
-    return ShardSample(info, SupervisionFlags.from_tuple(flags), calib, jpeg, groups.get("occ.npz"),
-                       groups.get("future.npz"), groups.get("ego.npz"), groups.get("agents.npz"),
-                       groups.get("map.npz"))
+    return jpeg
 
 
-def _load_npz(data: bytes, name: str, fail) -> dict[str, np.ndarray]:
+def _load_npz(data: bytes, name: str, fail: _Fail) -> dict[str, np.ndarray]:
     try:
         return npz_arrays(data)
     except ValueError as exc:
         raise fail(f"member {name} cannot be read: {exc}") from None
 
 
-def _build_group(name: str, arrays: dict[str, np.ndarray], grid: Optional[GridSpec], dims: dict[str, int], fail):
+def _build_group(name: str, arrays: dict[str, np.ndarray], grid: Optional[GridSpec], dims: dict[str, int],
+                 fail: _Fail) -> object:
+    """The member's group dataclass (``GROUP_TYPES``), once its arrays agree with the schema."""
     spec = member_spec(name)
     extra = sorted(set(arrays) - {a.name for a in spec.arrays})
     if extra:

@@ -9,6 +9,7 @@ collate casts, and so copies, them for the model; copy before writing into one).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, fields
 from typing import Optional, Union
 
@@ -102,6 +103,10 @@ GROUP_TYPES: dict[str, type] = {"calib.npz": Calibration, **{
 """The dataclass of each ``.npz`` member (field names = array names)."""
 
 
+LabelGroupArrays = Union[Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements]
+"""One label group's arrays (a :mod:`datatools.label_groups` dataclass)."""
+
+
 @dataclass(frozen=True)
 class ShardSample:
     """One decoded sample.
@@ -127,9 +132,21 @@ class ShardSample:
     map: Optional[MapElements] = None
     images: Optional[np.ndarray] = None
 
-    def label_groups(self) -> tuple[Union[Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements], ...]:
+    @classmethod
+    def from_groups(cls, meta: SampleMeta, supervision: SupervisionFlags, calib: Calibration,
+                    jpeg: tuple[Optional[bytes], ...], groups: Iterable[LabelGroupArrays]) -> ShardSample:
+        """A sample with these label groups, each in the field of its class (at most one per class)."""
+        by_field: dict[str, LabelGroupArrays] = {}
+        for group in groups:
+            name = _GROUP_FIELDS[type(group)]
+            if name in by_field:
+                raise ValueError(f"two {type(group).__name__} groups for one sample")
+            by_field[name] = group
+        return cls(meta, supervision, calib, jpeg, **by_field)
+
+    def label_groups(self) -> tuple[LabelGroupArrays, ...]:
         """The label groups the sample has, in shard member order (each names its ``GROUP``)."""
-        present = (self.occupancy, self.future, self.ego, self.agents, self.map)
+        present = (getattr(self, name) for name in _GROUP_FIELDS.values())
         return tuple(g for g in present if g is not None)
 
     def jpeg_of(self, channel: str) -> Optional[bytes]:
@@ -140,3 +157,8 @@ class ShardSample:
 def group_field_names(cls: type) -> tuple[str, ...]:
     """Field names of a group dataclass (used to check them against the schema)."""
     return tuple(f.name for f in fields(cls))
+
+
+_GROUP_FIELDS: dict[type, str] = {Occupancy: "occupancy", FutureOccupancy: "future", EgoMotion: "ego",
+                                  Agents: "agents", MapElements: "map"}
+"""The ShardSample field of each label group class, in shard member order."""

@@ -85,6 +85,10 @@ def test_a_shard_sample_lists_the_groups_it_has_in_member_order():
     part = ShardSample(None, None, None, (), map=groups[MapElements], occupancy=groups[Occupancy])
     assert [g.GROUP.member for g in part.label_groups()] == ["occ.npz", "map.npz"]
     assert ShardSample(None, None, None, ()).label_groups() == ()
+    rebuilt = ShardSample.from_groups(None, None, None, (), reversed(whole.label_groups()))
+    assert rebuilt == whole
+    with pytest.raises(ValueError, match="two MapElements"):
+        ShardSample.from_groups(None, None, None, (), [groups[MapElements], groups[MapElements]])
 
 
 def _annotations(kfs) -> list[Annotations]:
