@@ -64,7 +64,7 @@ def _child(args: argparse.Namespace) -> None:
     """One measurement, in its own process: build, then print the raw summary as JSON."""
     import resource
 
-    from labels.build import build_occ
+    from labels.build import BuildOptions, build_occ
     from labels.config import OccConfig
 
     def cpu() -> float:
@@ -73,8 +73,8 @@ def _child(args: argparse.Namespace) -> None:
 
     t, c = time.perf_counter(), cpu()
     load = os.getloadavg()[0]
-    summary = build_occ(OccConfig(mode=args.mode), args.data, "v1.0-synth", args.out, workers=args.workers,
-                        keyframe_limit=args.keyframe_limit, extras=args.extras, progress=False)
+    options = BuildOptions(workers=args.workers, keyframe_limit=args.keyframe_limit, extras=args.extras)
+    summary = build_occ(OccConfig(mode=args.mode), args.data, "v1.0-synth", args.out, options, progress=False)
     wall, cpu_s = time.perf_counter() - t, cpu() - c
 
     scenes = []

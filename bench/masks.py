@@ -48,14 +48,14 @@ def _timed(fn, repeats: int) -> tuple[object, dict]:
 
 
 def real_keyframe(repeats: int, work: Path) -> dict:
-    from labels.build import build_occ
+    from labels.build import BuildOptions, build_occ
     from labels.config import OccConfig
 
     root = REALDATA / "nuscenes-keyframe"
     if not root.is_dir():
         return {"skipped": f"real data not found at {root}"}
     store = work / "store_keyframe"
-    build_occ(OccConfig(), root, "v1.0-mini", store, workers=1, progress=False)
+    build_occ(OccConfig(), root, "v1.0-mini", store, BuildOptions(workers=1), progress=False)
     src = NuScenesSource(root, "v1.0-mini")
     kf = src.keyframes(src.scenes()[0])[0]
     sem = np.load(store / kf.scene_name / kf.token / "labels.npz")["semantics"]

@@ -31,6 +31,12 @@ class Export(str, Enum):
     surroundocc = "surroundocc"
 
 
+_FLAGS = {"split": "--split", "scenes": "--scenes", "workers": "--workers", "executor": "--executor",
+          "ray_address": "--ray-address", "exports": "--export", "keyframe_limit": "--keyframe-limit",
+          "extras": "--extras/--no-extras", "strict": "--strict"}
+"""The flag of each ``labels.build.BuildOptions`` field, to name it in a usage error."""
+
+
 def _scene_list(values: Optional[list[str]]) -> Optional[list[str]]:
     """``--scenes a --scenes b`` and ``--scenes a,b`` alike -> names, order kept, duplicates dropped."""
     if not values:
@@ -68,6 +74,7 @@ def build_occ(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over keyframes."),
 ) -> None:
     """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
+    from labels.build import BuildOptionError, BuildOptions
     from labels.build import build_occ as run
     from labels.config import OccConfig
 
@@ -75,13 +82,13 @@ def build_occ(
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder", param_hint="--dataroot")
     if out.exists() and not out.is_dir():
         raise typer.BadParameter(f"{out} exists and is not a folder", param_hint="--out")
-    if ray_address and executor is not Executor.ray:
-        raise typer.BadParameter("--ray-address needs --executor ray", param_hint="--ray-address")
-    exports = tuple(e.value for e in export or ())
-    if workers is not None and workers < 1:
-        raise typer.BadParameter("must be >= 1", param_hint="--workers")
-    if keyframe_limit is not None and keyframe_limit < 1:
-        raise typer.BadParameter("must be >= 1", param_hint="--keyframe-limit")
+    try:
+        options = BuildOptions(split=split, scenes=_scene_list(scenes), workers=workers,
+                               executor=executor.value, ray_address=ray_address,
+                               exports=tuple(e.value for e in export or ()), keyframe_limit=keyframe_limit,
+                               extras=extras, strict=strict)
+    except BuildOptionError as exc:
+        raise typer.BadParameter(exc.reason, param_hint=_FLAGS.get(exc.field, exc.field)) from None
     changes: dict = {"mode": mode.value}
     if semantic_max_distance is not None:
         changes["semantic_max_distance"] = semantic_max_distance
@@ -90,9 +97,7 @@ def build_occ(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     with handle_errors(RuntimeError):  # RuntimeError: the ray executor without Ray installed
-        summary = run(config, dataroot, version, out, split=split, scenes=_scene_list(scenes), workers=workers,
-                      executor=executor.value, ray_address=ray_address, strict=strict, exports=exports,
-                      keyframe_limit=keyframe_limit, extras=extras, progress=progress)
+        summary = run(config, dataroot, version, out, options, progress=progress)
     typer.echo(str(summary))
     if not summary.ok:
         raise typer.Exit(EXIT_DATA)

@@ -1,7 +1,8 @@
 """The ``build-occ`` driver: choose scenes, skip finished ones, run the rest, write the manifest.
 
 One task per scene (:mod:`labels.scene_task`), run in this process (``workers=1``), a local process
-pool or Ray (:mod:`labels.executors`). A scene counts as finished when its ``scene.json`` exists
+pool or Ray (:mod:`labels.executors`); which scenes, how they run and what is written are one
+:class:`BuildOptions`, checked when made. A scene counts as finished when its ``scene.json`` exists
 with the same build key (configuration fingerprint, exports, keyframe limit) and its label files
 are there; everything else is (re)built. The manifest lists every finished scene of the store with
 that build key, whichever run built it, so a dataset built in parts has one whole manifest. Labels
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -29,7 +31,7 @@ from labels.manifest import code_version, manifest_dict, read_scene_record, writ
 from labels.resume import source_key, store_lock
 from labels.scene_task import EXPORTS, SceneResult, SceneTask, build_key, register_source
 
-__all__ = ["BuildSummary", "build_occ", "default_workers"]
+__all__ = ["BuildOptionError", "BuildOptions", "BuildSummary", "build_occ", "default_workers"]
 
 
 def default_workers() -> int:
@@ -38,6 +40,94 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:
         return max(1, os.cpu_count() or 1)
+
+
+class BuildOptionError(ValueError):
+    """A :class:`BuildOptions` field with a value it cannot take.
+
+    Attributes:
+        field: the field's name, e.g. ``"workers"`` (the command line maps it to its flag).
+        reason: what is wrong, without the field's name, e.g. ``"must be >= 1, got 0"``.
+    """
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field} {reason}")
+        self.field = field
+        self.reason = reason
+
+
+def _positive(field: str, value: Optional[int]) -> None:
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise BuildOptionError(field, f"must be an integer >= 1, got {value!r}")
+    if value < 1:
+        raise BuildOptionError(field, f"must be >= 1, got {value}")
+
+
+def _names(field: str, value: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(value, str):  # one name given bare would otherwise read as its letters
+        raise BuildOptionError(field, f"must be a sequence of names, not the string {value!r}")
+    names = tuple(value)
+    bad = [n for n in names if not isinstance(n, str) or not n]
+    if bad:
+        raise BuildOptionError(field, f"must hold non-empty strings, got {bad!r}")
+    return names
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """The choices of one ``build-occ`` run besides the generator's :class:`~labels.config.OccConfig`.
+
+    Every field is checked, and normalised, once, here; a bad value raises
+    :class:`BuildOptionError` (a ``ValueError``) naming the field.
+
+    Attributes:
+        split: restrict to a devkit split or a key of ``<version>/splits.json``; None: every scene.
+        scenes: restrict to these scene names (within ``split`` if given), kept as a tuple in the
+            order given (recorded so in the manifest); None: no restriction.
+        workers: parallel scene tasks, >= 1; None: all cores (:func:`default_workers`). 1 runs in the
+            calling process.
+        executor: one of :data:`labels.executors.EXECUTORS`: ``process`` (local pool) or ``ray``.
+        ray_address: the Ray cluster to join (only with ``executor="ray"``); None: start a local one.
+        exports: extra formats from :data:`labels.scene_task.EXPORTS`, e.g. ``("surroundocc",)``;
+            stored sorted and without duplicates (it is part of the build key).
+        keyframe_limit: only the first N >= 1 keyframes of each scene (quick looks, benchmarks);
+            None: every keyframe.
+        extras: also build the label groups beside occupancy (masks, flow, future, trajectories,
+            agents, map; :mod:`labels.extras`).
+        strict: any problem makes :attr:`BuildSummary.ok` False (the command line exits non-zero).
+    """
+
+    split: Optional[str] = None
+    scenes: Optional[tuple[str, ...]] = None
+    workers: Optional[int] = None
+    executor: str = "process"
+    ray_address: Optional[str] = None
+    exports: tuple[str, ...] = ()
+    keyframe_limit: Optional[int] = None
+    extras: bool = True
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        if self.executor not in EXECUTORS:
+            raise BuildOptionError("executor", f"must be one of {EXECUTORS}, got {self.executor!r}")
+        if self.ray_address and self.executor != "ray":
+            raise BuildOptionError("ray_address", f"needs executor 'ray', got executor {self.executor!r}")
+        _positive("workers", self.workers)
+        _positive("keyframe_limit", self.keyframe_limit)
+        exports = tuple(sorted(set(_names("exports", self.exports))))
+        unknown = [e for e in exports if e not in EXPORTS]
+        if unknown:
+            raise BuildOptionError("exports", f"has unknown export(s) {unknown}; known: {EXPORTS}")
+        object.__setattr__(self, "exports", exports)
+        if self.scenes is not None:
+            object.__setattr__(self, "scenes", _names("scenes", self.scenes))
+
+    @property
+    def worker_count(self) -> int:
+        """:attr:`workers`, with None resolved to all cores."""
+        return default_workers() if self.workers is None else self.workers
 
 
 @dataclass(frozen=True)
@@ -106,7 +196,7 @@ class BuildSummary:
         return "\n".join(lines)
 
 
-def _select(src: NuScenesSource, split: Optional[str], scenes: Optional[list[str]]) -> list:
+def _select(src: NuScenesSource, split: Optional[str], scenes: Optional[Sequence[str]]) -> list:
     records = src.scenes(split)
     if scenes:
         known = {r.name: r for r in records}
@@ -139,62 +229,41 @@ def _clean_root(out: Path) -> None:
                 p.unlink(missing_ok=True)
 
 
-def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path | str, *,
-              split: Optional[str] = None, scenes: Optional[list[str]] = None, workers: Optional[int] = None,
-              executor: str = "process", ray_address: Optional[str] = None, strict: bool = False,
-              exports: tuple = (), keyframe_limit: Optional[int] = None, extras: bool = True,
-              progress: bool = True) -> BuildSummary:
+def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path | str,
+              options: BuildOptions = BuildOptions(), *, progress: bool = True) -> BuildSummary:
     """Build semantic occupancy labels for a dataset into a label store.
 
     Args:
         config: the generator's parameters (recorded in the manifest).
         dataroot, version: the nuScenes-format dataset.
         out: the label store root (created).
-        split: restrict to a devkit split or a key of ``<version>/splits.json``.
-        scenes: restrict to these scene names (within ``split`` if given).
-        workers: parallel scene tasks (default: all cores); 1 runs in this process.
-        executor: ``process`` (local pool) or ``ray``.
-        ray_address: Ray cluster to join (default: start a local one).
-        strict: any problem makes :attr:`BuildSummary.ok` False (the CLI exits non-zero).
-        exports: extra formats, e.g. ``("surroundocc",)``.
-        keyframe_limit: only the first N keyframes of each scene (quick looks, benchmarks).
-        extras: also build the label groups beside occupancy (masks, flow, future, trajectories,
-            agents, map; :mod:`labels.extras`).
+        options: which scenes, how to run them and what to write (:class:`BuildOptions`, checked when
+            made); the default builds every scene on all cores with the label groups beside occupancy.
         progress: show a progress bar over keyframes.
     Returns:
         The :class:`BuildSummary`; ``out/manifest.json`` is written.
     Raises:
         DataError: the dataset cannot be opened, a requested scene or split does not exist, or
             another run is writing the store (:func:`labels.resume.store_lock`).
-        ValueError: unknown executor or export.
+        TypeError: ``options`` is not a :class:`BuildOptions`.
     """
     t_start = time.perf_counter()
-    if executor not in EXECUTORS:
-        raise ValueError(f"executor must be one of {EXECUTORS}, got {executor!r}")
-    exports = tuple(sorted(set(exports)))
-    unknown = [e for e in exports if e not in EXPORTS]
-    if unknown:
-        raise ValueError(f"unknown export(s) {unknown}; known: {EXPORTS}")
-    if keyframe_limit is not None and keyframe_limit < 1:
-        raise ValueError(f"keyframe_limit must be >= 1, got {keyframe_limit}")
-    workers = default_workers() if workers is None else int(workers)
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    if not isinstance(options, BuildOptions):
+        raise TypeError(f"options must be a BuildOptions, got {type(options).__name__}")
     out = Path(out)
     src = NuScenesSource(dataroot, version)
     register_source(src)
-    records = _select(src, split, scenes)
+    records = _select(src, options.split, options.scenes)
     with store_lock(out):
-        return _build_locked(config, src, version, out, records, split, scenes, workers, executor, ray_address,
-                             strict, exports, keyframe_limit, extras, progress, t_start)
+        return _build_locked(config, src, version, out, records, options, progress=progress, t_start=t_start)
 
 
 def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Path, records: list,
-                  split: Optional[str], scenes: Optional[list[str]], workers: int, executor: str,
-                  ray_address: Optional[str], strict: bool, exports: tuple, keyframe_limit: Optional[int],
-                  extras: bool, progress: bool, t_start: float) -> BuildSummary:
+                  options: BuildOptions, *, progress: bool, t_start: float) -> BuildSummary:
     """:func:`build_occ` once the store's lock is held."""
     _clean_root(out)
+    workers, executor = options.worker_count, options.executor
+    exports, keyframe_limit, extras = options.exports, options.keyframe_limit, options.extras
     source = source_key(src.dataroot, version)
     key = build_key(config, exports, keyframe_limit, extras, source)
 
@@ -223,7 +292,7 @@ def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Pat
 
     try:
         if executor == "ray":
-            run_ray(tasks, on_result, workers, ray_address)
+            run_ray(tasks, on_result, workers, options.ray_address)
         elif workers == 1 or len(tasks) <= 1:
             for task in tasks:
                 run_inline([task], on_result, lambda scene=task.scene: tick(scene))
@@ -245,8 +314,10 @@ def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Pat
             earlier = _finished(out, name, key)
             if earlier is not None:
                 listed.append(earlier)
-    manifest = manifest_dict(config, listed, version=version, split=split, scenes_requested=scenes,
-                             exports=exports, keyframe_limit=keyframe_limit, build_key=key, code=code_version(),
-                             extras=extras)
+    scenes_requested = None if options.scenes is None else list(options.scenes)
+    manifest = manifest_dict(config, listed, version=version, split=options.split,
+                             scenes_requested=scenes_requested, exports=exports,
+                             keyframe_limit=keyframe_limit, build_key=key, code=code_version(), extras=extras)
     path = write_manifest(out, manifest)
-    return BuildSummary(out, path, tuple(ordered), time.perf_counter() - t_start, workers, executor, strict)
+    seconds = time.perf_counter() - t_start
+    return BuildSummary(out, path, tuple(ordered), seconds, workers, executor, options.strict)

@@ -12,7 +12,7 @@ from datatools.classes import OCC_EMPTY
 
 @pytest.mark.slow
 def test_build_occ_writes_the_extra_groups_with_flags_and_reasons(realdata_dir, tmp_path):
-    from labels.build import build_occ
+    from labels.build import BuildOptions, build_occ
     from labels.config import OccConfig
 
     root = realdata_dir / "nuscenes-keyframe"
@@ -21,7 +21,7 @@ def test_build_occ_writes_the_extra_groups_with_flags_and_reasons(realdata_dir, 
     stale = out / "scene-0001" / token / "map.npz"
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"left by an earlier build")
-    summary = build_occ(OccConfig(), root, "v1.0-mini", out, workers=1, progress=False)
+    summary = build_occ(OccConfig(), root, "v1.0-mini", out, BuildOptions(workers=1), progress=False)
     assert summary.ok
     folder = out / "scene-0001" / token
     with np.load(folder / "labels.npz", allow_pickle=False) as z:

@@ -15,7 +15,7 @@ from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN
 from datatools.synth import SynthConfig, generate
 from labels.aggregate import aggregate_scene
-from labels.build import build_occ
+from labels.build import BuildOptions, build_occ
 from labels.config import OccConfig
 from labels.occupancy import label_keyframe
 from labels.resume import code_fingerprint, store_lock
@@ -68,7 +68,8 @@ def test_a_missing_lidarseg_file_affects_only_its_keyframe(tiny, tmp_path) -> No
 
 
 def _build(root, out):
-    return build_occ(FAST, root, VERSION, out, workers=1, keyframe_limit=1, extras=False, progress=False)
+    options = BuildOptions(workers=1, keyframe_limit=1, extras=False)
+    return build_occ(FAST, root, VERSION, out, options, progress=False)
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from labels.build import build_occ
+from labels.build import BuildOptions, build_occ
 from labels.config import OccConfig
 from labels.executors import run_ray
 from labels.scene_task import SceneResult, SceneTask, run_scene_task
@@ -46,9 +46,11 @@ def local_ray():
 
 @pytest.mark.slow
 def test_ray_executor_gives_the_process_executors_bytes_and_survives_a_dead_worker(synth_root, tmp_path, local_ray):
-    kw = dict(scenes=["synth-0000"], keyframe_limit=2, extras=False, progress=False)
-    reference = build_occ(FAST, synth_root, VERSION, tmp_path / "process", workers=1, **kw)
-    on_ray = build_occ(FAST, synth_root, VERSION, tmp_path / "ray", workers=2, executor="ray", **kw)
+    kw = dict(scenes=("synth-0000",), keyframe_limit=2, extras=False)
+    reference = build_occ(FAST, synth_root, VERSION, tmp_path / "process", BuildOptions(workers=1, **kw),
+                          progress=False)
+    on_ray = build_occ(FAST, synth_root, VERSION, tmp_path / "ray",
+                       BuildOptions(workers=2, executor="ray", **kw), progress=False)
     assert on_ray.executor == "ray" and [r.status for r in on_ray.scenes] == ["done"]
     assert _label_files(tmp_path / "ray") == _label_files(tmp_path / "process")
     assert [s.flags for s in on_ray.scenes[0].samples] == [s.flags for s in reference.scenes[0].samples]

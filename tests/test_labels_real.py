@@ -18,7 +18,7 @@ from datatools.geometry import transform_points
 from datatools.grid import SURROUNDOCC_GRID
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
-from labels.build import build_occ
+from labels.build import BuildOptions, build_occ
 from labels.config import OccConfig
 from labels.heights import HeightConfig
 
@@ -40,8 +40,8 @@ def _sequence(realdata_dir: Path) -> Path:
 @pytest.fixture(scope="module")
 def sequence_default(realdata_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("seq_default")
-    summary = build_occ(OccConfig(), _sequence(realdata_dir), "v1.0-mini", out, workers=1,
-                        exports=("surroundocc",), progress=False)
+    summary = build_occ(OccConfig(), _sequence(realdata_dir), "v1.0-mini", out,
+                        BuildOptions(workers=1, exports=("surroundocc",)), progress=False)
     return summary, out
 
 
@@ -94,8 +94,8 @@ def test_real_sequence_default_mode_with_surroundocc_export(realdata_dir, sequen
 @pytest.mark.slow
 def test_real_sequence_faithful_mode_matches_surroundoccs_counts(realdata_dir, sequence_default, tmp_path):
     out = tmp_path / "faithful"
-    summary = build_occ(OccConfig(mode="faithful"), _sequence(realdata_dir), "v1.0-mini", out, workers=1,
-                        exports=("surroundocc",), keyframe_limit=1, progress=False)
+    summary = build_occ(OccConfig(mode="faithful"), _sequence(realdata_dir), "v1.0-mini", out,
+                        BuildOptions(workers=1, exports=("surroundocc",), keyframe_limit=1), progress=False)
     assert summary.ok and summary.num_samples == 1
     sample = summary.scenes[0].samples[0]
     rows = np.load(out / sample.exports["surroundocc"])
@@ -106,7 +106,8 @@ def test_real_sequence_faithful_mode_matches_surroundoccs_counts(realdata_dir, s
     # other scans' road off the faithful mode's many layers) the default mode finds the surfaces
     # the faithful one finds, give or take one voxel
     as_given = build_occ(OccConfig(heights=HeightConfig(recover=False)), _sequence(realdata_dir), "v1.0-mini",
-                         tmp_path / "as_given", workers=1, keyframe_limit=1, extras=False, progress=False)
+                         tmp_path / "as_given", BuildOptions(workers=1, keyframe_limit=1, extras=False),
+                         progress=False)
     default = np.load(tmp_path / "as_given" / as_given.scenes[0].samples[0].path)["semantics"]
     faithful = np.load(out / sample.path)["semantics"]
     near_default = binary_dilation(default != OCC_EMPTY, np.ones((3, 3, 3), bool))
@@ -117,7 +118,7 @@ def test_real_sequence_faithful_mode_matches_surroundoccs_counts(realdata_dir, s
 def test_real_keyframe_without_lidarseg_gets_box_classes(realdata_dir, tmp_path):
     root = realdata_dir / "nuscenes-keyframe"
     out = tmp_path / "kf"
-    summary = build_occ(OccConfig(), root, "v1.0-mini", out, workers=1, progress=False)
+    summary = build_occ(OccConfig(), root, "v1.0-mini", out, BuildOptions(workers=1), progress=False)
     assert summary.num_samples == 1 and not summary.failed
     kinds = {p.kind: p for p in summary.problems}
     assert kinds["single_keyframe_scene"].sample == "e93e98b63d3b40209056d129dc53ceee"

@@ -21,7 +21,7 @@ from datatools.errors import DataError
 from datatools.nuscenes_source import NuScenesSource
 from datatools.supervision import OCC_UNKNOWN
 from labels.baseline import single_frame_labels
-from labels.build import build_occ
+from labels.build import BuildOptions, build_occ
 from labels.config import OccConfig
 from labels.quality import QualityCounts, count_labels
 from labels.resume import LOCK_NAME
@@ -60,15 +60,15 @@ def _manifest(out: Path) -> dict:
 def built(synth_root, tmp_path_factory):
     """Both scenes, fast meshing, every label group, one worker: the reference of the machinery tests."""
     out = tmp_path_factory.mktemp("labels") / "w1"
-    summary = build_occ(FAST, synth_root, VERSION, out, workers=1, progress=False)
+    summary = build_occ(FAST, synth_root, VERSION, out, BuildOptions(workers=1), progress=False)
     return summary, out
 
 
 @pytest.mark.slow
 def test_quality_floor_against_the_analytic_truth(synth_root, tmp_path):
     out = tmp_path / "default"
-    summary = build_occ(OccConfig(), synth_root, VERSION, out, scenes=["synth-0000"], workers=1, extras=False,
-                        progress=False)
+    summary = build_occ(OccConfig(), synth_root, VERSION, out,
+                        BuildOptions(scenes=("synth-0000",), workers=1, extras=False), progress=False)
     assert not summary.failed and summary.num_samples == 6
     src = NuScenesSource(synth_root, VERSION)
     counts, baseline = QualityCounts.zero(), QualityCounts.zero()
@@ -90,14 +90,16 @@ def test_output_does_not_depend_on_the_worker_count(synth_root, built, tmp_path)
     summary, out = built
     assert [r.status for r in summary.scenes] == ["done", "done"] and summary.num_samples == 12
     out2 = tmp_path / "w2"
-    summary2 = build_occ(FAST, synth_root, VERSION, out2, workers=2, progress=False)
+    summary2 = build_occ(FAST, synth_root, VERSION, out2, BuildOptions(workers=2), progress=False)
     assert summary2.workers == 2 and [r.status for r in summary2.scenes] == ["done", "done"]
     assert _label_files(out2) == _label_files(out)
     assert _manifest(out2) == _manifest(out)
-    again = build_occ(FAST, synth_root, VERSION, out2, workers=2, progress=False)  # nothing left to do
+    # nothing left to do
+    again = build_occ(FAST, synth_root, VERSION, out2, BuildOptions(workers=2), progress=False)
     assert [r.status for r in again.scenes] == ["reused", "reused"]
     assert _label_files(out2) == _label_files(out)
-    part = build_occ(FAST, synth_root, VERSION, out2, scenes=["synth-0001"], workers=2, progress=False)
+    part = build_occ(FAST, synth_root, VERSION, out2, BuildOptions(scenes=("synth-0001",), workers=2),
+                     progress=False)
     assert [r.scene for r in part.scenes] == ["synth-0001"]
     whole = _manifest(out2)  # still lists the scene the earlier runs finished
     assert whole["dataset"]["scenes_requested"] == ["synth-0001"]
@@ -118,9 +120,10 @@ def test_sigkill_mid_scene_then_rerun_gives_the_same_bytes(synth_root, built, tm
     _, reference = built
     out = tmp_path / "killed"
     scene = "synth-0001"
-    cmd = [sys.executable, "-c", "from labels.build import build_occ; from labels.config import OccConfig; "
+    cmd = [sys.executable, "-c", "from labels.build import BuildOptions, build_occ; "
+           "from labels.config import OccConfig; "
            f"build_occ(OccConfig(**{FAST_FIELDS!r}), {str(synth_root)!r}, {VERSION!r}, {str(out)!r}, "
-           f"scenes=[{scene!r}], workers=1, progress=False)"]
+           f"BuildOptions(scenes=({scene!r},), workers=1), progress=False)"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 240
@@ -131,7 +134,8 @@ def test_sigkill_mid_scene_then_rerun_gives_the_same_bytes(synth_root, built, tm
         proc.wait()
     written = list((out / scene).glob("*/labels.npz"))
     assert written and not (out / scene / "scene.json").exists(), "the kill did not land mid-scene"
-    summary = build_occ(FAST, synth_root, VERSION, out, scenes=[scene], workers=1, progress=False)
+    summary = build_occ(FAST, synth_root, VERSION, out, BuildOptions(scenes=(scene,), workers=1),
+                        progress=False)
     assert [r.status for r in summary.scenes] == ["done"]
     assert _label_files(out) == _scene_part(_label_files(reference), scene)
     assert _scene_manifest(out, scene) == _scene_manifest(reference, scene)
@@ -149,8 +153,9 @@ def test_scene_without_lidarseg_gets_box_classes_and_unknown_static(synth_root, 
     (root / VERSION / "lidarseg.json").unlink()
     shutil.rmtree(root / "lidarseg")
     out = tmp_path / "out"
-    summary = build_occ(FAST, root, VERSION, out, scenes=["synth-0000"], workers=1, keyframe_limit=2,
-                        extras=False, progress=False)
+    summary = build_occ(FAST, root, VERSION, out,
+                        BuildOptions(scenes=("synth-0000",), workers=1, keyframe_limit=2, extras=False),
+                        progress=False)
     assert not summary.failed and summary.num_samples == 2
     assert not [p for p in summary.problems if p.kind == "missing_lidarseg"]  # the documented rule, not a problem
     src = NuScenesSource(root, VERSION)
@@ -212,7 +217,7 @@ def test_bad_input_is_named_degraded_as_documented_and_leaves_other_scenes_alone
     floating = _add_empty_box(root, kfs[1].token)
 
     out = tmp_path / "out"
-    summary = build_occ(FAST, root, VERSION, out, workers=1, progress=False)
+    summary = build_occ(FAST, root, VERSION, out, BuildOptions(workers=1), progress=False)
     assert not summary.failed and summary.num_samples == 12  # every sample still has labels
     found = {p.kind: p for p in summary.problems}
     assert found["truncated_points"].path == str(truncated) and found["truncated_points"].action == "skipped_sweep"
@@ -249,5 +254,6 @@ def test_bad_input_is_named_degraded_as_documented_and_leaves_other_scenes_alone
 
 def test_unknown_scene_is_refused_by_name(synth_root, tmp_path):
     with pytest.raises(DataError, match="synth-9999"):
-        build_occ(OccConfig(), synth_root, VERSION, tmp_path / "out", scenes=["synth-9999"], workers=1, progress=False)
+        build_occ(OccConfig(), synth_root, VERSION, tmp_path / "out",
+                  BuildOptions(scenes=("synth-9999",), workers=1), progress=False)
     assert not (tmp_path / "out").exists()

@@ -197,11 +197,11 @@ def test_build_occ_labels_of_the_real_keyframe_line_up_with_its_boxes(keyframe_r
     from datatools.classes import OCC_COLORS
     from datatools.viz.bev_view import BevView
     from datatools.viz.legend import TITLE_HEIGHT
-    from labels.build import build_occ
+    from labels.build import BuildOptions, build_occ
     from labels.config import OccConfig
 
     store = tmp_path / "labels"
-    build_occ(OccConfig(), keyframe_root, "v1.0-mini", store, workers=1, progress=False)
+    build_occ(OccConfig(), keyframe_root, "v1.0-mini", store, BuildOptions(workers=1), progress=False)
     out = tmp_path / "o"
     r = _run(["--labels", str(store), "--sample", _TOKEN, "--dataroot", str(keyframe_root), "--version", "v1.0-mini",
               "--out", str(out), "--only", "occupancy_3d,cameras_occupancy"])
