@@ -3,7 +3,6 @@ nuScenes-format dataset, one parallel, resumable task per scene."""
 
 from __future__ import annotations
 
-import dataclasses
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -11,6 +10,8 @@ from typing import Optional
 import typer
 
 from cli.errors import EXIT_DATA, handle_errors
+from cli.overrides import key_values
+from datatools.config_io import apply_overrides
 from labels.config import MODES
 
 Mode = Enum("Mode", {mode: mode for mode in MODES}, type=str)
@@ -72,6 +73,9 @@ def build_occ(
     extras: bool = typer.Option(True, "--extras/--no-extras", help="Also build the label groups beside occupancy "
                                 "(visibility masks, flow, future, trajectories, agents, map)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over keyframes."),
+    settings: Optional[list[str]] = typer.Option(None, "--set", help="A generator setting KEY=VALUE (repeatable), "
+                                                 "keys as in the manifest's config, e.g. heights.recover=false, "
+                                                 "box_scale=1.2; applied after --mode and --semantic-max-distance."),
 ) -> None:
     """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
     from labels.build import BuildOptionError, BuildOptions
@@ -89,11 +93,12 @@ def build_occ(
                                extras=extras, strict=strict)
     except BuildOptionError as exc:
         raise typer.BadParameter(exc.reason, param_hint=_FLAGS.get(exc.field, exc.field)) from None
-    changes: dict = {"mode": mode.value}
+    changes: dict[str, object] = {"mode": mode.value}
     if semantic_max_distance is not None:
         changes["semantic_max_distance"] = semantic_max_distance
+    changes.update(key_values(settings or (), param_hint="--set"))
     try:
-        config = dataclasses.replace(OccConfig(), **changes)
+        config = apply_overrides(OccConfig(), changes, what="label config")
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     with handle_errors(RuntimeError):  # RuntimeError: the ray executor without Ray installed

@@ -18,6 +18,7 @@ from typing import List, Optional
 import typer
 
 from cli.errors import handle_errors
+from cli.overrides import key_values
 from model.config import preset_names
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
@@ -30,17 +31,14 @@ Preset = Enum("Preset", {name: name for name in preset_names()}, type=str)
 def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
     """``["train.lr=1e-4", "model.num_gaussians=64"]`` -> (model/loss overrides, train overrides)."""
     model, train = {}, {}
-    for word in words:
-        key, sep, value = word.partition("=")
-        if not sep or not key:
-            raise typer.BadParameter(f"override {word!r} is not key=value")
+    for key, value in key_values(words).items():
         group = key.split(".", 1)[0]
         if group == "train":
             train[key] = value
         elif group in ("model", "loss"):
             model[key] = value
         else:
-            raise typer.BadParameter(f"override {word!r}: keys start with train., model. or loss.")
+            raise typer.BadParameter(f"override {key}={value!r}: keys start with train., model. or loss.")
     return model, train
 
 

@@ -66,3 +66,33 @@ def test_the_cli_reports_a_bad_option_as_a_usage_error_naming_it(tmp_path, args,
     assert result.exit_code == 2, result.output
     assert "Invalid value for" in result.stderr and option in result.stderr, result.stderr
     assert "Traceback" not in result.output and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("heights.recover=maybe", "needs true/false"),
+    ("box_scal=1.2", "known: mode, grid"),
+    ("box_scale", "is not key=value"),
+    ("box_scale=0.5", "box_scale must be >= 1"),
+])
+def test_a_bad_generator_setting_is_a_usage_error(tmp_path, setting, message):
+    result = runner.invoke(app, ["build-occ", "--dataroot", str(tmp_path), "--version", "v1.0-mini",
+                                 "--out", str(tmp_path / "out"), "--no-progress", "--set", setting])
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.stderr.split()), result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_generator_settings_reach_the_recorded_config(synth_root, tmp_path):
+    import json
+
+    out = tmp_path / "labels"
+    result = runner.invoke(app, ["build-occ", "--dataroot", str(synth_root), "--version", "v1.0-synth",
+                                 "--out", str(out), "--scenes", "synth-0000", "--keyframe-limit", "1", "--workers",
+                                 "1", "--no-extras", "--no-progress", "--semantic-max-distance", "2",
+                                 "--set", "heights.recover=false", "--set", "box_scale=1.25",
+                                 "--set", "ego_half_extent=2.5,2.5,3"])
+    assert result.exit_code == 0, result.output
+    recorded = OccConfig.from_dict(json.loads((out / "manifest.json").read_text())["config"])
+    assert recorded == dataclasses.replace(OccConfig(), semantic_max_distance=2.0, box_scale=1.25,
+                                           ego_half_extent=(2.5, 2.5, 3.0),
+                                           heights=dataclasses.replace(OccConfig().heights, recover=False))
