@@ -13,6 +13,7 @@ model can only learn the scene through its parameters, which is what overfitting
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -86,6 +87,58 @@ def _label_points(p: np.ndarray, centers: np.ndarray, sizes: np.ndarray, yaws: n
     return lab
 
 
+_MAX_OBJECTS = 6
+_MAX_MAP_ELEMENTS = 6
+
+
+@dataclass(frozen=True)
+class _Objects:
+    """The sample's cars and pedestrians in the current ego frame (``N`` objects, float64 metres).
+
+    Attributes:
+        center, size: ``(N, 3)`` box centre (on the ground plus half the height) and ``(l, w, h)``.
+        yaw: ``(N,)`` radians; velocity: ``(N, 2)`` m/s, constant.
+        occ_class: ``(N,)`` occupancy ids; det_label: ``(N,)`` indices into ``DETECTION_CLASSES``.
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    occ_class: np.ndarray
+    det_label: np.ndarray
+
+    def moved(self, seconds: float) -> np.ndarray:
+        """``(N, 3)`` centres after ``seconds`` at their velocities."""
+        center = self.center.copy()
+        center[:, :2] += self.velocity * seconds
+        return center
+
+
+@dataclass(frozen=True)
+class _Sample:
+    """One sample's arrays, named and shaped as the :class:`Batch` fields without the batch axis
+    (float64 / int64 / bool; the masks are derived from the labels when the batch is stacked)."""
+
+    images: np.ndarray
+    prev_ego_from_ego: np.ndarray
+    occ_semantics: np.ndarray
+    mask_camera: np.ndarray
+    flow: np.ndarray
+    future_semantics: np.ndarray
+    future_ego_from_ego: np.ndarray
+    gt_boxes: np.ndarray
+    gt_velocity: np.ndarray
+    gt_labels: np.ndarray
+    gt_future: np.ndarray
+    map_polylines: np.ndarray
+    map_labels: np.ndarray
+    ego_future: np.ndarray
+    ego_history: np.ndarray
+    ego_velocity: np.ndarray
+    command: int
+
+
 def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int = 0,
                          label_grid: GridSpec | None = None) -> Batch:
     """A random but self-consistent :class:`~model.data.batch.Batch` (see the module docstring).
@@ -99,135 +152,135 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
     m = cfg.model
     grid = label_grid or m.label_grid
     steps = m.heads.future_steps
-    npts = m.heads.map_points
-    h, w = m.image_size
-    centres = grid.voxel_centers().reshape(-1, 3)
-    voxel_z = float(grid.voxel_size[2])
-    cam_mask = (np.abs(centres[:, 0]) < 40.0) & (np.abs(centres[:, 1]) < 40.0)
-    ks, ego_from_cam, img_from_ego = synthetic_cameras(m.num_cameras, (h, w))
-    car, ped = DETECTION_CLASSES.index("car"), DETECTION_CLASSES.index("pedestrian")
-    out: dict[str, list] = {k: [] for k in (
-        "images", "occ", "mask", "flow", "fut", "fut_pose", "boxes", "vel", "labels", "bmask", "bfut", "bfmask",
-        "polys", "plabels", "pmask", "ego_future", "ego_history", "ego_velocity", "command", "prev")}
-    nmax, mmax = 6, 6
-    for i in range(batch_size):
-        rng = np.random.default_rng(seed * 1000 + i)
-        v_ego = float(rng.uniform(3.0, 7.0))
-        omega = float(rng.uniform(-0.12, 0.12))
-        n_obj = int(rng.integers(2, nmax + 1))
-        kinds = rng.random(n_obj) < 0.6
-        centers, sizes, yaws, vels, classes, det_labels = [], [], [], [], [], []
-        for is_car in kinds:
-            for _ in range(50):
-                xy = rng.uniform([-30, -6], [30, 6]) if is_car else rng.uniform([-25, -10], [25, 10])
-                if np.abs(xy).max() > 6 and all(np.linalg.norm(xy - c[:2]) > 6 for c in centers):
-                    break
-            size = np.array([4.5, 1.9, 1.6]) if is_car else np.array([0.7, 0.7, 1.8])
-            yaw = float(rng.choice([0.0, math.pi])) + float(rng.normal(0, 0.1)) if is_car else float(rng.uniform(-3, 3))
-            speed = float(rng.uniform(0, 8)) if is_car else float(rng.uniform(0, 1.5))
-            centers.append(np.array([xy[0], xy[1], size[2] / 2]))
-            sizes.append(size)
-            yaws.append(yaw)
-            vels.append(speed * np.array([math.cos(yaw), math.sin(yaw)]))
-            classes.append(4 if is_car else 7)
-            det_labels.append(car if is_car else ped)
-        c_arr, s_arr, y_arr = np.array(centers), np.array(sizes), np.array(yaws)
-        v_arr, cls_arr = np.array(vels), np.array(classes)
-        occ = _label_points(centres, c_arr, s_arr, y_arr, cls_arr, voxel_z)
-        flow = np.zeros((len(centres), 3))
-        idx = points_in_boxes(centres, c_arr, s_arr, y_arr)
-        flow[idx >= 0, :2] = v_arr[idx[idx >= 0]]
-        fut_occ, fut_pose, ego_future = [], [], []
-        x = y = yaw_e = 0.0
-        for k in range(1, steps + 1):
-            yaw_mid = yaw_e + 0.25 * omega
-            x, y = x + v_ego * 0.5 * math.cos(yaw_mid), y + v_ego * 0.5 * math.sin(yaw_mid)
-            yaw_e = yaw_e + 0.5 * omega
-            pose = _pose(x, y, yaw_e)                                   # ego_t <- ego_t+k
-            c_k = c_arr.copy()
-            c_k[:, :2] += v_arr * 0.5 * k
-            # Future labels in the current ego frame, as the label store writes them.
-            fut_occ.append(_label_points(centres, c_k, s_arr, y_arr, cls_arr, voxel_z))
-            fut_pose.append(pose)
-            lidar = pose @ _EGO_FROM_LIDAR[:, 3]                        # waypoints track the LiDAR origin
-            ego_future.append([lidar[0], lidar[1], yaw_e])
-        lateral = ego_future[-1][1]
-        command = 1 if lateral > 2.0 else (0 if lateral < -2.0 else 2)
-        # oldest first, the last 0.5 s ago (the label store's order)
-        history = [[_EGO_FROM_LIDAR[0, 3] - v_ego * 0.5 * k, _EGO_FROM_LIDAR[1, 3], 0.0] for k in range(4, 0, -1)]
-        boxes = np.zeros((nmax, 7))
-        boxes[:n_obj] = np.concatenate([c_arr, s_arr, y_arr[:, None]], axis=1)
-        vel = np.zeros((nmax, 2))
-        vel[:n_obj] = v_arr
-        labels = np.full(nmax, -1)
-        labels[:n_obj] = det_labels
-        bfut = np.zeros((nmax, steps, 2))
-        bfut[:n_obj] = c_arr[:, None, :2] + v_arr[:, None] * 0.5 * np.arange(1, steps + 1)[None, :, None]
-        polys = np.zeros((mmax, npts, 2))
-        plabels = np.full(mmax, -1)
-        xs = np.linspace(-30.0, 30.0, npts)
-        n_lines = int(rng.integers(3, 6))      # centre divider, lane dividers, boundaries: a varying subset
-        for j, (yy, lab) in enumerate(((0.0, 0), (7.0, 2), (-7.0, 2), (3.5, 0), (-3.5, 0))[:n_lines]):
-            polys[j] = np.stack([xs, np.full(npts, yy)], axis=1)
-            plabels[j] = lab
-        x0 = float(rng.uniform(-20.0, 16.0))
-        perimeter = np.array([[x0, -7], [x0 + 4, -7], [x0 + 4, 7], [x0, 7], [x0, -7]], dtype=np.float64)
-        seg = np.linspace(0, 4, npts)
-        a = np.floor(np.minimum(seg, 3.999)).astype(int)
-        polys[5] = perimeter[a] + (seg - a)[:, None] * (perimeter[a + 1] - perimeter[a])
-        plabels[5] = 1
-        img = rng.normal(0.0, 1.0, (m.num_cameras, 3, h, w))
-        prev = np.eye(4)
-        prev[0, 3] = v_ego * 0.5            # a current-frame point is this much further ahead of the previous ego
-        out["images"].append(img)
-        out["occ"].append(occ.reshape(grid.shape))
-        out["mask"].append(cam_mask.reshape(grid.shape))
-        out["flow"].append(flow.reshape(*grid.shape, 3))
-        out["fut"].append(np.stack(fut_occ).reshape(steps, *grid.shape))
-        out["fut_pose"].append(np.stack(fut_pose))
-        out["boxes"].append(boxes)
-        out["vel"].append(vel)
-        out["labels"].append(labels)
-        out["bmask"].append(labels >= 0)
-        out["bfut"].append(bfut)
-        out["bfmask"].append(np.repeat((labels >= 0)[:, None], steps, axis=1))
-        out["polys"].append(polys)
-        out["plabels"].append(plabels)
-        out["pmask"].append(plabels >= 0)
-        out["ego_future"].append(np.array(ego_future))
-        out["ego_history"].append(np.array(history))
-        out["ego_velocity"].append(np.array([v_ego, 0.0]))
-        out["command"].append(command)
-        out["prev"].append(prev)
+    samples = [_sample(np.random.default_rng(seed * 1000 + i), cfg, grid) for i in range(batch_size)]
+    ks, ego_from_cam, img_from_ego = synthetic_cameras(m.num_cameras, tuple(m.image_size))
 
-    def f32(name: str) -> torch.Tensor:
-        return torch.as_tensor(np.stack(out[name]), dtype=torch.float32)
-
-    def i64(name: str) -> torch.Tensor:
-        return torch.as_tensor(np.stack(out[name]), dtype=torch.int64)
-
-    def bl(name: str) -> torch.Tensor:
-        return torch.as_tensor(np.stack(out[name]), dtype=torch.bool)
-
-    b = batch_size
+    def stack(name: str, dtype: torch.dtype) -> torch.Tensor:
+        return torch.as_tensor(np.stack([getattr(s, name) for s in samples]), dtype=dtype)
 
     def tile(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.repeat(a[None], b, axis=0), dtype=torch.float32)
+        return torch.as_tensor(np.repeat(a[None], batch_size, axis=0), dtype=torch.float32)
 
+    b, f32, i64 = batch_size, torch.float32, torch.int64
+    labels, map_labels = stack("gt_labels", i64), stack("map_labels", i64)
     return Batch(
-        images=f32("images"), img_from_ego=tile(img_from_ego), intrinsics=tile(ks), ego_from_cam=tile(ego_from_cam),
-        ego_from_lidar=tile(_EGO_FROM_LIDAR),
-        prev_ego_from_ego=f32("prev"), is_first=torch.ones(b, dtype=torch.bool),
-        occ_semantics=i64("occ"), mask_camera=bl("mask"), flow=f32("flow"),
-        future_semantics=i64("fut"), future_valid=torch.ones(b, steps, dtype=torch.bool),
-        future_ego_from_ego=f32("fut_pose"),
-        gt_boxes=f32("boxes"), gt_velocity=f32("vel"), gt_labels=i64("labels"), gt_box_mask=bl("bmask"),
-        gt_future=f32("bfut"), gt_future_mask=bl("bfmask"),
-        map_polylines=f32("polys"), map_labels=i64("plabels"), map_mask=bl("pmask"),
-        ego_future=f32("ego_future"), ego_future_mask=torch.ones(b, steps, dtype=torch.bool),
-        ego_history=f32("ego_history"), ego_history_mask=torch.ones(b, 4, dtype=torch.bool),
-        ego_velocity=f32("ego_velocity"), command=torch.as_tensor(out["command"], dtype=torch.int64),
+        images=stack("images", f32), img_from_ego=tile(img_from_ego), intrinsics=tile(ks),
+        ego_from_cam=tile(ego_from_cam), ego_from_lidar=tile(_EGO_FROM_LIDAR),
+        prev_ego_from_ego=stack("prev_ego_from_ego", f32), is_first=torch.ones(b, dtype=torch.bool),
+        occ_semantics=stack("occ_semantics", i64), mask_camera=stack("mask_camera", torch.bool),
+        flow=stack("flow", f32), future_semantics=stack("future_semantics", i64),
+        future_valid=torch.ones(b, steps, dtype=torch.bool), future_ego_from_ego=stack("future_ego_from_ego", f32),
+        gt_boxes=stack("gt_boxes", f32), gt_velocity=stack("gt_velocity", f32), gt_labels=labels,
+        gt_box_mask=labels >= 0, gt_future=stack("gt_future", f32),
+        gt_future_mask=(labels >= 0)[:, :, None].expand(-1, -1, steps).clone(),
+        map_polylines=stack("map_polylines", f32), map_labels=map_labels, map_mask=map_labels >= 0,
+        ego_future=stack("ego_future", f32), ego_future_mask=torch.ones(b, steps, dtype=torch.bool),
+        ego_history=stack("ego_history", f32), ego_history_mask=torch.ones(b, 4, dtype=torch.bool),
+        ego_velocity=stack("ego_velocity", f32), command=torch.as_tensor([s.command for s in samples], dtype=i64),
         supervision=Supervision.all_true(b),
         tokens=[f"synthetic{seed:04d}{i:03d}" for i in range(b)], prev_tokens=[""] * b,
         scenes=[f"synthetic-scene-{seed:04d}-{i:03d}" for i in range(b)],
     )
+
+
+def _sample(rng: np.random.Generator, cfg: GaussianADConfig, grid: GridSpec) -> _Sample:
+    """One sample of the world (the draws from ``rng`` in a fixed order: ego, objects, map, images)."""
+    m = cfg.model
+    steps = m.heads.future_steps
+    centres = grid.voxel_centers().reshape(-1, 3)
+    voxel_z = float(grid.voxel_size[2])
+    v_ego = float(rng.uniform(3.0, 7.0))
+    omega = float(rng.uniform(-0.12, 0.12))
+    obj = _objects(rng)
+    n = len(obj.yaw)
+    flow = np.zeros((len(centres), 3))
+    idx = points_in_boxes(centres, obj.center, obj.size, obj.yaw)
+    flow[idx >= 0, :2] = obj.velocity[idx[idx >= 0]]
+    poses, ego_future = _ego_future(v_ego, omega, steps)
+    # Future labels in the current ego frame, as the label store writes them.
+    future = [_label_points(centres, obj.moved(0.5 * k), obj.size, obj.yaw, obj.occ_class, voxel_z)
+              for k in range(1, steps + 1)]
+    lateral = ego_future[-1][1]
+    boxes = np.zeros((_MAX_OBJECTS, 7))
+    boxes[:n] = np.concatenate([obj.center, obj.size, obj.yaw[:, None]], axis=1)
+    velocity = np.zeros((_MAX_OBJECTS, 2))
+    velocity[:n] = obj.velocity
+    labels = np.full(_MAX_OBJECTS, -1)
+    labels[:n] = obj.det_label
+    agent_future = np.zeros((_MAX_OBJECTS, steps, 2))
+    agent_future[:n] = obj.center[:, None, :2] + obj.velocity[:, None] * 0.5 * np.arange(1, steps + 1)[None, :, None]
+    polylines, map_labels = _map_elements(rng, m.heads.map_points)
+    images = rng.normal(0.0, 1.0, (m.num_cameras, 3, *m.image_size))
+    prev = np.eye(4)
+    prev[0, 3] = v_ego * 0.5            # a current-frame point is this much further ahead of the previous ego
+    cam_mask = (np.abs(centres[:, 0]) < 40.0) & (np.abs(centres[:, 1]) < 40.0)
+    return _Sample(
+        images=images, prev_ego_from_ego=prev,
+        occ_semantics=_label_points(centres, obj.center, obj.size, obj.yaw, obj.occ_class, voxel_z).reshape(grid.shape),
+        mask_camera=cam_mask.reshape(grid.shape), flow=flow.reshape(*grid.shape, 3),
+        future_semantics=np.stack(future).reshape(steps, *grid.shape), future_ego_from_ego=np.stack(poses),
+        gt_boxes=boxes, gt_velocity=velocity, gt_labels=labels, gt_future=agent_future,
+        map_polylines=polylines, map_labels=map_labels, ego_future=np.array(ego_future),
+        # oldest first, the last 0.5 s ago (the label store's order)
+        ego_history=np.array([[_EGO_FROM_LIDAR[0, 3] - v_ego * 0.5 * k, _EGO_FROM_LIDAR[1, 3], 0.0]
+                              for k in range(4, 0, -1)]),
+        ego_velocity=np.array([v_ego, 0.0]), command=1 if lateral > 2.0 else (0 if lateral < -2.0 else 2))
+
+
+def _objects(rng: np.random.Generator) -> _Objects:
+    """Two to six cars (on the road, along it) and pedestrians, at least 6 m from the ego and each other."""
+    car, ped = DETECTION_CLASSES.index("car"), DETECTION_CLASSES.index("pedestrian")
+    n_obj = int(rng.integers(2, _MAX_OBJECTS + 1))
+    kinds = rng.random(n_obj) < 0.6
+    centers, sizes, yaws, vels, classes, det_labels = [], [], [], [], [], []
+    for is_car in kinds:
+        for _ in range(50):
+            xy = rng.uniform([-30, -6], [30, 6]) if is_car else rng.uniform([-25, -10], [25, 10])
+            if np.abs(xy).max() > 6 and all(np.linalg.norm(xy - c[:2]) > 6 for c in centers):
+                break
+        size = np.array([4.5, 1.9, 1.6]) if is_car else np.array([0.7, 0.7, 1.8])
+        yaw = float(rng.choice([0.0, math.pi])) + float(rng.normal(0, 0.1)) if is_car else float(rng.uniform(-3, 3))
+        speed = float(rng.uniform(0, 8)) if is_car else float(rng.uniform(0, 1.5))
+        centers.append(np.array([xy[0], xy[1], size[2] / 2]))
+        sizes.append(size)
+        yaws.append(yaw)
+        vels.append(speed * np.array([math.cos(yaw), math.sin(yaw)]))
+        classes.append(4 if is_car else 7)
+        det_labels.append(car if is_car else ped)
+    return _Objects(np.array(centers), np.array(sizes), np.array(yaws), np.array(vels), np.array(classes),
+                    np.array(det_labels))
+
+
+def _ego_future(v_ego: float, omega: float, steps: int) -> tuple[list[np.ndarray], list[list[float]]]:
+    """The ego driving at ``v_ego`` m/s and turning at ``omega`` rad/s for ``steps`` keyframes of
+    0.5 s: per step ``ego_t <- ego_t+k`` ``(4, 4)`` and the LiDAR-origin waypoint ``[x, y, yaw]``."""
+    poses, waypoints = [], []
+    x = y = yaw = 0.0
+    for _ in range(steps):
+        yaw_mid = yaw + 0.25 * omega
+        x, y = x + v_ego * 0.5 * math.cos(yaw_mid), y + v_ego * 0.5 * math.sin(yaw_mid)
+        yaw = yaw + 0.5 * omega
+        pose = _pose(x, y, yaw)
+        lidar = pose @ _EGO_FROM_LIDAR[:, 3]                        # waypoints track the LiDAR origin
+        poses.append(pose)
+        waypoints.append([lidar[0], lidar[1], yaw])
+    return poses, waypoints
+
+
+def _map_elements(rng: np.random.Generator, npts: int) -> tuple[np.ndarray, np.ndarray]:
+    """A varying subset of the centre divider, lane dividers and road boundaries along x, and one
+    pedestrian crossing (a closed polygon): ``(M, npts, 2)`` points and ``(M,)`` labels (-1: none)."""
+    polys = np.zeros((_MAX_MAP_ELEMENTS, npts, 2))
+    labels = np.full(_MAX_MAP_ELEMENTS, -1)
+    xs = np.linspace(-30.0, 30.0, npts)
+    n_lines = int(rng.integers(3, 6))
+    for j, (yy, lab) in enumerate(((0.0, 0), (7.0, 2), (-7.0, 2), (3.5, 0), (-3.5, 0))[:n_lines]):
+        polys[j] = np.stack([xs, np.full(npts, yy)], axis=1)
+        labels[j] = lab
+    x0 = float(rng.uniform(-20.0, 16.0))
+    perimeter = np.array([[x0, -7], [x0 + 4, -7], [x0 + 4, 7], [x0, 7], [x0, -7]], dtype=np.float64)
+    seg = np.linspace(0, 4, npts)
+    a = np.floor(np.minimum(seg, 3.999)).astype(int)
+    polys[5] = perimeter[a] + (seg - a)[:, None] * (perimeter[a + 1] - perimeter[a])
+    labels[5] = 1
+    return polys, labels
