@@ -163,6 +163,30 @@ def map_index(src: NuScenesSource, location: str) -> MapIndex:
     return _MAP_INDEXES[key]
 
 
+@dataclass
+class _Outcome:
+    """What the extra groups of one keyframe have produced so far (filled group by group, in the
+    order of :meth:`SceneExtras.keyframe`; the fields of :class:`KeyframeExtras`)."""
+
+    label_arrays: dict = field(default_factory=dict)
+    files: dict = field(default_factory=dict)
+    flags: dict = field(default_factory=dict)
+    reasons: dict = field(default_factory=dict)
+    problems: list = field(default_factory=list)
+
+    def decide(self, flag: str, ok: bool, reason: str = "") -> None:
+        """Set ``flag``; a False one keeps ``reason``."""
+        self.flags[flag] = bool(ok)
+        if not ok:
+            self.reasons[flag] = reason
+
+
+def _camera_views(kf: Keyframe) -> list[CameraView]:
+    """The keyframe's cameras as pinhole views in its ego frame (``ego_from_global @ global_from_cam``)."""
+    return [CameraView(c.intrinsic, kf.ego_from_global @ c.global_from_cam, c.width, c.height)
+            for c in kf.cameras.values()]
+
+
 class SceneExtras:
     """The extra label groups of one scene's keyframes.
 
@@ -220,92 +244,110 @@ class SceneExtras:
 
     def keyframe(self, index: int) -> KeyframeExtras:
         """Every extra group of keyframe ``index`` (see the module docstring for the flags)."""
+        out = _Outcome()
+        groups = {"mask_lidar": self._add_mask_lidar, "mask_camera": self._add_mask_camera,
+                  "flow": self._add_flow, "future": self._add_future, "trajectory": self._add_trajectory,
+                  "agents": self._add_agents, "map": self._add_map}  # in ExtrasTiming's names
+        times: dict = {}
+        for name, add in groups.items():
+            t = time.perf_counter()
+            add(index, out)
+            times[name] = time.perf_counter() - t
+        missing = [f for f in EXTRA_FLAGS if f not in out.flags]
+        if missing:  # every flag must be decided, with a reason when False
+            token = self.keyframes[index].token
+            raise RuntimeError(f"extra supervision flags not set for sample {token}: {missing}")
+        return KeyframeExtras(out.label_arrays, out.files, out.flags, out.reasons, tuple(out.problems),
+                              ExtrasTiming(**times))
+
+    def _is_last(self, index: int) -> bool:
+        """Whether keyframe ``index`` is the last of the scene (it has no future)."""
+        return index == len(self.keyframes) - 1
+
+    def _add_mask_lidar(self, index: int, out: _Outcome) -> None:
+        """``mask_lidar``: ``grid.shape`` uint8, 1 where a LiDAR ray (of the keyframe's scan, and of the
+        scene's aggregated static returns when given) observed the voxel, keyframe ego frame."""
+        kf = self.keyframes[index]
+        try:
+            out.label_arrays["mask_lidar"] = self._mask_lidar(kf)
+            out.decide("mask_lidar", True)
+        except DataError as err:
+            out.decide("mask_lidar", False, f"LiDAR scan unreadable: {err.message}")
+            out.problems.append(Problem.from_error(err, "degraded", kf.token))
+
+    def _add_mask_camera(self, index: int, out: _Outcome) -> None:
+        """``mask_camera``: ``grid.shape`` uint8, 1 where some camera sees the voxel before an occupied
+        one blocks its view, keyframe ego frame."""
         kf = self.keyframes[index]
         sem = self.semantics[index]
-        flags: dict = {}
-        reasons: dict = {}
-        label_arrays: dict = {}
-        files: dict = {}
-        problems: list[Problem] = []
-        times: dict = {}
-        last = index == len(self.keyframes) - 1
-
-        def put(flag: str, ok: bool, reason: str = "") -> None:
-            flags[flag] = bool(ok)
-            if not ok:
-                reasons[flag] = reason
-
-        t = time.perf_counter()
-        try:
-            label_arrays["mask_lidar"] = self._mask_lidar(kf)
-            put("mask_lidar", True)
-        except DataError as err:
-            put("mask_lidar", False, f"LiDAR scan unreadable: {err.message}")
-            problems.append(Problem.from_error(err, "degraded", kf.token))
-        times["mask_lidar"] = time.perf_counter() - t
-
-        t = time.perf_counter()
         if sem is None:
-            put("mask_camera", False, "no occupancy for this keyframe")
+            out.decide("mask_camera", False, "no occupancy for this keyframe")
         elif not kf.cameras:
-            put("mask_camera", False, "the sample has no camera")
+            out.decide("mask_camera", False, "the sample has no camera")
         else:
-            views = [CameraView(c.intrinsic, kf.ego_from_global @ c.global_from_cam, c.width, c.height)
-                     for c in kf.cameras.values()]
-            label_arrays["mask_camera"] = camera_visibility(sem != OCC_EMPTY, views, self.grid, self.config.visibility)
-            put("mask_camera", True)
-        times["mask_camera"] = time.perf_counter() - t
+            occupied = sem != OCC_EMPTY
+            out.label_arrays["mask_camera"] = camera_visibility(occupied, _camera_views(kf), self.grid,
+                                                                self.config.visibility)
+            out.decide("mask_camera", True)
 
-        t = time.perf_counter()
+    def _add_flow(self, index: int, out: _Outcome) -> None:
+        """``flow``: ``(*grid.shape, 3)`` float16 object voxel motion, metres per flow horizon, keyframe
+        ego frame (see :func:`labels.flow.occupancy_flow`)."""
+        sem = self.semantics[index]
         if sem is None:
-            put("flow", False, "no occupancy for this keyframe")
+            out.decide("flow", False, "no occupancy for this keyframe")
         elif not self.annotated:
-            put("flow", False, "the scene has no annotations: object motion is unknown")
+            out.decide("flow", False, "the scene has no annotations: object motion is unknown")
         else:
             flow, why = self._flow(index, sem)
             if flow is not None:
-                label_arrays["flow"] = flow
-            put("flow", flow is not None, why)
-        times["flow"] = time.perf_counter() - t
+                out.label_arrays["flow"] = flow
+            out.decide("flow", flow is not None, why)
 
-        t = time.perf_counter()
+    def _add_future(self, index: int, out: _Outcome) -> None:
+        """The ``future`` file: the occupancy of the next ``FUTURE_STEPS`` keyframes in this keyframe's
+        ego frame, ``(F, X, Y, Z)`` uint8 with per-step validity and poses
+        (:class:`labels.future.FutureLabels`)."""
         fut = future_labels(self.keyframes, index, self.semantics, self.grid, FUTURE_STEPS)
         if fut.valid.any():
-            files[FutureOccupancy.GROUP.stem] = fut.arrays()
-            put("future_occupancy", True)
+            out.files[FutureOccupancy.GROUP.stem] = fut.arrays()
+            out.decide("future_occupancy", True)
         else:
-            put("future_occupancy", False, "last keyframe of the scene" if last else
-                f"no later keyframe has occupancy ({'; '.join(sorted(set(r for r in fut.reasons if r)))})")
-        times["future"] = time.perf_counter() - t
+            why = "; ".join(sorted(set(r for r in fut.reasons if r)))
+            out.decide("future_occupancy", False, "last keyframe of the scene" if self._is_last(index) else
+                       f"no later keyframe has occupancy ({why})")
 
-        t = time.perf_counter()
+    def _add_trajectory(self, index: int, out: _Outcome) -> None:
+        """The ``trajectory`` file: the ego vehicle's ``(6, 3)`` future and ``(4, 3)`` past float32
+        ``[x, y, yaw]`` waypoints, its motion and command (:class:`labels.trajectory.EgoTrajectory`);
+        always written, ``planning`` needs a future waypoint."""
         traj = ego_trajectory(self.keyframes, index, self._scan_times, self._scan_poses, self._can_bus)
-        files[EgoMotion.GROUP.stem] = traj.arrays()
-        put("planning", bool(traj.future_valid.any()), "last keyframe of the scene: no future waypoint")
-        times["trajectory"] = time.perf_counter() - t
+        out.files[EgoMotion.GROUP.stem] = traj.arrays()
+        out.decide("planning", bool(traj.future_valid.any()),
+                   "last keyframe of the scene: no future waypoint")
 
-        t = time.perf_counter()
+    def _add_agents(self, index: int, out: _Outcome) -> None:
+        """The ``agents`` file: the keyframe's N annotated boxes and their T future steps in its ego
+        frame (:class:`labels.agents.AgentLabels`); flags ``detection`` and ``motion``."""
         if not self.annotated:
-            put("detection", False, "the scene has no annotations (unannotated split)")
-            put("motion", False, "the scene has no annotations (unannotated split)")
+            out.decide("detection", False, "the scene has no annotations (unannotated split)")
+            out.decide("motion", False, "the scene has no annotations (unannotated split)")
         else:
-            files[Agents.GROUP.stem] = agent_labels(self.annotations, index, kf.ego_from_global).arrays()
-            put("detection", True)
-            put("motion", not last, "last keyframe of the scene: no future")
-        times["agents"] = time.perf_counter() - t
+            kf = self.keyframes[index]
+            out.files[Agents.GROUP.stem] = agent_labels(self.annotations, index, kf.ego_from_global).arrays()
+            out.decide("detection", True)
+            out.decide("motion", not self._is_last(index), "last keyframe of the scene: no future")
 
-        t = time.perf_counter()
+    def _add_map(self, index: int, out: _Outcome) -> None:
+        """The ``map`` file: ``(M, K, 2)`` float32 map polylines around the ego vehicle, metres,
+        keyframe ego frame, with their classes (:class:`labels.vectormap.VectorMap`)."""
         if self.map is None:
-            put("map", False, self.map_reason)
+            out.decide("map", False, self.map_reason)
         else:
-            files[MapElements.GROUP.stem] = vector_map(self.map, kf.global_from_ego, self.config.vector_map).arrays()
-            put("map", True)
-        times["map"] = time.perf_counter() - t
-
-        missing = [f for f in EXTRA_FLAGS if f not in flags]
-        if missing:  # every flag must be decided, with a reason when False
-            raise RuntimeError(f"extra supervision flags not set for sample {kf.token}: {missing}")
-        return KeyframeExtras(label_arrays, files, flags, reasons, tuple(problems), ExtrasTiming(**times))
+            kf = self.keyframes[index]
+            elements = vector_map(self.map, kf.global_from_ego, self.config.vector_map)
+            out.files[MapElements.GROUP.stem] = elements.arrays()
+            out.decide("map", True)
 
     def _mask_lidar(self, kf: Keyframe) -> np.ndarray:
         pts = self.src.load_points(kf.lidar, "lidar")[:, :3]

@@ -23,9 +23,10 @@ import json
 import resource
 import time
 import traceback
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np
 
@@ -41,8 +42,9 @@ from datatools.geometry import invert_transform
 from datatools.grid import SURROUNDOCC_GRID
 from datatools.label_groups import Occupancy
 from datatools.nuscenes_source import NuScenesSource
+from datatools.records import Keyframe
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
-from labels.aggregate import aggregate_scene, static_rays
+from labels.aggregate import SceneAggregate, aggregate_scene, static_rays
 from labels.config import OccConfig
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
 from labels.extras import (
@@ -55,8 +57,8 @@ from labels.extras import (
 )
 from labels.occupancy import label_keyframe
 from labels.problems import Problem
-from labels.semantics import static_labels
-from labels.surface import surfaces
+from labels.semantics import StaticLabels, static_labels
+from labels.surface import KeyframeSurface, surfaces
 
 __all__ = ["SceneTask", "SampleResult", "SceneTiming", "SceneResult", "run_scene_task", "build_key",
            "failed_result", "register_source", "SCENE_RECORD", "LABELS_FILE", "EXPORTS"]
@@ -300,95 +302,224 @@ def failed_result(task: SceneTask, problem: Problem, seconds: float = 0.0) -> Sc
 
 def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
          on_keyframe: Optional[Callable[[], None]]) -> SceneResult:
+    """Build one scene's labels, write every sample's files and the scene record.
+
+    Args:
+        task: what to build and where.
+        key: the scene's :func:`build_key`, recorded in ``scene.json``.
+        scene_dir: ``<out>/<scene>``, where the sample folders and the record go.
+        t_start: ``time.perf_counter()`` when the task started (the timing's total counts from it).
+        on_keyframe: called after each keyframe with occupancy.
+    Returns:
+        The recorded :class:`SceneResult` (status ``done``).
+    Raises:
+        DataError: the scene's records cannot be read (:func:`run_scene_task` turns it into a
+            failed scene, as it does any other exception).
+    """
     config = task.config
     src = _source(task.dataroot, task.version)
     scene = src.scene(task.scene)
-    t0 = time.perf_counter()
-    agg = aggregate_scene(src, scene, config)
-    static = static_labels(agg, config)
-    t_aggregate = time.perf_counter() - t0
-    todo = agg.keyframes if not task.keyframe_limit else agg.keyframes[: task.keyframe_limit]
+    clock = _StageClock()
+    with clock.stage("aggregate"):
+        agg = aggregate_scene(src, scene, config)
+        static = static_labels(agg, config)
     problems = list(agg.problems)
-    samples: list[SampleResult] = []
-    built: list = []  # (keyframe, semantics, exports) of every keyframe with labels, in time order
-    t_surface = t_label = t_extras = t_write = 0.0
-    t0 = time.perf_counter()
-    for surface in surfaces(agg, config, todo):
-        t1 = time.perf_counter()
-        t_surface += t1 - t0
-        kb = surface.keyframe
-        kf = kb.keyframe
-        if len(surface.samples) == 0:
-            problems.append(Problem("no_points", "no LiDAR point of the scene falls in this keyframe's range: "
-                                    "no labels", None, kf.token, "skipped_sample"))
-            samples.append(_skipped_sample(kb, "skipped: no LiDAR point in range"))
-            t0 = time.perf_counter()
-            continue
-        semantics = label_keyframe(surface, static, config)
-        exported = {}
-        if EXPORT_NAME in task.exports:
-            lidar_from_ego = invert_transform(kf.ego_from_lidar)
-            exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, config, lidar_from_ego,
-                                                                     SURROUNDOCC_GRID))
-        t2 = time.perf_counter()
-        t_label += t2 - t1
 
-        built.append((kf, semantics, exported))
-        if on_keyframe is not None:
-            on_keyframe()
-        t0 = time.perf_counter()
-
-    # ---- extra label groups (visibility, flow, future, trajectory, agents, map): labels.extras ----
-    # Future occupancy needs the grids of the keyframes that follow, so the groups run once every
-    # keyframe of the scene has its occupancy; then each sample's files are written.
-    t2 = time.perf_counter()
-    grids = {kf.token: semantics for kf, semantics, _ in built}
-    scene_kfs = [kb.keyframe for kb in agg.keyframes]
-    scene_extras = None
-    if task.extras:
-        ex_config = extras_config(config)
-        rays = static_rays(agg, ex_config.visibility.aggregate_cell)
-        scene_extras = SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], config.grid,
-                                   ex_config, agg.heights, rays)
+    # occupancy of every keyframe first: future occupancy needs the grids of the keyframes that follow
+    labelled, samples = _label_keyframes(task, agg, static, clock, problems, on_keyframe)
+    with clock.stage("extras"):
+        scene_extras = _scene_extras(task, src, agg, labelled)
     if scene_extras is not None:
         problems.extend(scene_extras.problems)
-    t_extras += time.perf_counter() - t2
-    for kf, semantics, exported in built:
-        t2 = time.perf_counter()
-        extras = scene_extras.keyframe(kf.index) if scene_extras is not None else _extras_not_built()
+    for lab in labelled:
+        with clock.stage("extras"):
+            extras = (scene_extras.keyframe(lab.keyframe.index) if scene_extras is not None
+                      else _extras_not_built())
         problems.extend(extras.problems)
-        t3 = time.perf_counter()
-        t_extras += t3 - t2
-        # ---- end of the extra label groups' part; below, the sample is written as before ----
+        with clock.stage("write"):
+            flags, reasons = _sample_flags(lab, extras, agg.has_lidarseg)
+            export_paths = _write_sample(task, scene_dir, lab, extras)
+        samples.append(_sample_result(task, agg, lab, flags, reasons, export_paths))
 
-        flags, reasons = _occupancy_flags(semantics, agg.has_lidarseg)
-        flags.update({f: bool(v) for f, v in extras.flags.items() if f not in OCCUPANCY_FLAGS})
-        reasons.update({f: r for f, r in extras.reasons.items() if f not in OCCUPANCY_FLAGS and not flags.get(f)})
-        missing = [f for f in SUPERVISION_FLAGS if f not in flags]
-        if missing:
-            raise RuntimeError(f"supervision flags not set for sample {kf.token}: {missing}")
-        sample_dir = scene_dir / kf.token
-        write_npz_atomic(sample_dir / LABELS_FILE, Occupancy(semantics=semantics, **extras.label_arrays).arrays())
-        for stem, arrays in extras.files.items():
-            write_npz_atomic(sample_dir / f"{stem}.npz", arrays)
-        for stem in EXTRA_FILES:  # a group not built this time leaves no file from an earlier run
-            if stem not in extras.files:
-                (sample_dir / f"{stem}.npz").unlink(missing_ok=True)
-        export_paths = {}
-        for name, array in exported.items():
-            path = surroundocc_path(task.out, kf.lidar.path)
-            write_npy_atomic(path, array)
-            export_paths[name] = path.relative_to(task.out).as_posix()
-        t_write += time.perf_counter() - t3
-        occupied = int((semantics != OCC_EMPTY).sum())
-        samples.append(SampleResult(kf.token, kf.index, kf.timestamp, f"{task.scene}/{kf.token}/{LABELS_FILE}",
-                                    flags, reasons, occupied, export_paths, agg.heights.at(kf.lidar.timestamp)))
     samples.sort(key=lambda s: s.index)
-    timing = SceneTiming(t_aggregate, t_surface, t_label, t_extras, t_write, time.perf_counter() - t_start)
+    timing = clock.timing(time.perf_counter() - t_start)
     result = SceneResult(task.scene, scene.token, "done", tuple(samples), tuple(problems), timing,
                          agg.num_scans, agg.num_scans_total, _peak_rss_mib(), key)
     write_json_atomic(scene_dir / SCENE_RECORD, result.to_dict())
     return result
+
+
+class _StageClock:
+    """Wall-clock seconds per stage of one scene, summed over every timed block of a stage."""
+
+    STAGES = ("aggregate", "surface", "label", "extras", "write")
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(self.STAGES, 0.0)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Add the time spent in the ``with`` block to stage ``name``."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t0
+
+    def timed(self, items: Iterable, name: str) -> Iterator:
+        """Yield from ``items``, adding the time each item takes to produce to stage ``name`` (neither
+        the consumer's work between items nor the final, exhausted step is counted)."""
+        it = iter(items)
+        while True:
+            t0 = time.perf_counter()
+            item = next(it, _END)
+            if item is _END:
+                return
+            self.seconds[name] += time.perf_counter() - t0
+            yield item
+
+    def timing(self, total: float) -> SceneTiming:
+        """The stages so far, with ``total`` seconds for the whole task."""
+        return SceneTiming(**self.seconds, total=total)
+
+
+_END = object()  # marks an exhausted iterator in _StageClock.timed
+
+
+@dataclass(frozen=True)
+class _Labelled:
+    """The occupancy of one keyframe, waiting for its extra label groups and its files.
+
+    Attributes:
+        keyframe: the keyframe (pose height-corrected, as the aggregate's keyframes are).
+        semantics: ``config.grid.shape`` uint8 class per voxel, keyframe ego frame (17 empty,
+            1..16 classes, 0 ignore, 255 occupied with unknown class).
+        exports: export name -> array to write; ``surroundocc``: ``(N, 4)`` int64 rows
+            ``[ix, iy, iz, label]`` on ``SURROUNDOCC_GRID`` in the keyframe's LiDAR frame.
+    """
+
+    keyframe: Keyframe
+    semantics: np.ndarray
+    exports: dict
+
+
+def _label_keyframes(task: SceneTask, agg: SceneAggregate, static: StaticLabels, clock: _StageClock,
+                     problems: list[Problem], on_keyframe: Optional[Callable[[], None]]
+                     ) -> tuple[list[_Labelled], list[SampleResult]]:
+    """Surface and semantic occupancy of the task's keyframes (the first ``keyframe_limit``).
+
+    Args:
+        task: the scene task (configuration, exports, keyframe limit).
+        agg: the scene's aggregate.
+        static: its labelled static points.
+        clock: gets the ``surface`` and ``label`` seconds.
+        problems: a keyframe without any point in range is appended here (``no_points``).
+        on_keyframe: called after each keyframe with occupancy.
+    Returns:
+        The keyframes with occupancy, in time order, and a skipped :class:`SampleResult` for each
+        keyframe without any point in range.
+    """
+    todo = agg.keyframes if not task.keyframe_limit else agg.keyframes[: task.keyframe_limit]
+    labelled: list[_Labelled] = []
+    skipped: list[SampleResult] = []
+    for surface in clock.timed(surfaces(agg, task.config, todo), "surface"):
+        kb = surface.keyframe
+        if len(surface.samples) == 0:
+            problems.append(Problem("no_points", "no LiDAR point of the scene falls in this keyframe's range: "
+                                    "no labels", None, kb.keyframe.token, "skipped_sample"))
+            skipped.append(_skipped_sample(kb, "skipped: no LiDAR point in range"))
+            continue
+        with clock.stage("label"):
+            labelled.append(_label(task, surface, static))
+        if on_keyframe is not None:
+            on_keyframe()
+    return labelled, skipped
+
+
+def _label(task: SceneTask, surface: KeyframeSurface, static: StaticLabels) -> _Labelled:
+    """One keyframe's semantic occupancy on the native grid (ego frame) and, when asked for, on the
+    SurroundOcc export's grid (LiDAR frame)."""
+    kf = surface.keyframe.keyframe
+    semantics = label_keyframe(surface, static, task.config)
+    exported = {}
+    if EXPORT_NAME in task.exports:
+        lidar_from_ego = invert_transform(kf.ego_from_lidar)
+        exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, task.config, lidar_from_ego,
+                                                                 SURROUNDOCC_GRID))
+    return _Labelled(kf, semantics, exported)
+
+
+def _scene_extras(task: SceneTask, src: NuScenesSource, agg: SceneAggregate,
+                  labelled: list[_Labelled]) -> Optional[SceneExtras]:
+    """The extra label groups of the scene (visibility, flow, future, trajectory, agents, map;
+    :mod:`labels.extras`) over every keyframe of the scene, with the grids of those labelled (None
+    for the others); None when the task builds no extras."""
+    if not task.extras:
+        return None
+    grids = {lab.keyframe.token: lab.semantics for lab in labelled}
+    scene_kfs = [kb.keyframe for kb in agg.keyframes]
+    ex_config = extras_config(task.config)
+    rays = static_rays(agg, ex_config.visibility.aggregate_cell)
+    return SceneExtras(src, scene_kfs, [grids.get(k.token) for k in scene_kfs], task.config.grid, ex_config,
+                       agg.heights, rays)
+
+
+def _sample_flags(lab: _Labelled, extras: KeyframeExtras, has_lidarseg: bool) -> tuple[dict, dict]:
+    """Every supervision flag of a sample (occupancy's own, the others from the extras) and the
+    reason of each False one.
+
+    Raises:
+        RuntimeError: a flag of ``SUPERVISION_FLAGS`` was left undecided.
+    """
+    flags, reasons = _occupancy_flags(lab.semantics, has_lidarseg)
+    flags.update({f: bool(v) for f, v in extras.flags.items() if f not in OCCUPANCY_FLAGS})
+    reasons.update({f: r for f, r in extras.reasons.items() if f not in OCCUPANCY_FLAGS and not flags.get(f)})
+    missing = [f for f in SUPERVISION_FLAGS if f not in flags]
+    if missing:
+        raise RuntimeError(f"supervision flags not set for sample {lab.keyframe.token}: {missing}")
+    return flags, reasons
+
+
+def _write_sample(task: SceneTask, scene_dir: Path, lab: _Labelled, extras: KeyframeExtras) -> dict:
+    """Write one sample's files: ``<scene>/<token>/labels.npz`` (``semantics``, then the extras' label
+    arrays), one ``<stem>.npz`` per extra file group built (removing those of groups not built), and
+    the exports.
+
+    Returns:
+        Export name -> file relative to the store root.
+    """
+    kf = lab.keyframe
+    sample_dir = scene_dir / kf.token
+    occupancy = Occupancy(semantics=lab.semantics, **extras.label_arrays)
+    write_npz_atomic(sample_dir / LABELS_FILE, occupancy.arrays())
+    for stem, arrays in extras.files.items():
+        write_npz_atomic(sample_dir / f"{stem}.npz", arrays)
+    for stem in EXTRA_FILES:  # a group not built this time leaves no file from an earlier run
+        if stem not in extras.files:
+            (sample_dir / f"{stem}.npz").unlink(missing_ok=True)
+    return _write_exports(task, kf, lab.exports)
+
+
+def _sample_result(task: SceneTask, agg: SceneAggregate, lab: _Labelled, flags: dict, reasons: dict,
+                   export_paths: dict) -> SampleResult:
+    """The record of a written sample: its files, flags, occupied-voxel count and the height added to
+    its pose (metres)."""
+    kf = lab.keyframe
+    occupied = int((lab.semantics != OCC_EMPTY).sum())
+    path = f"{task.scene}/{kf.token}/{LABELS_FILE}"
+    return SampleResult(kf.token, kf.index, kf.timestamp, path, flags, reasons, occupied, export_paths,
+                        agg.heights.at(kf.lidar.timestamp))
+
+
+def _write_exports(task: SceneTask, kf: Keyframe, exported: dict) -> dict:
+    """Write a keyframe's export arrays (``.npy``, named after its LiDAR file); returns export name ->
+    path relative to the store root."""
+    export_paths = {}
+    for name, array in exported.items():
+        path = surroundocc_path(task.out, kf.lidar.path)
+        write_npy_atomic(path, array)
+        export_paths[name] = path.relative_to(task.out).as_posix()
+    return export_paths
 
 
 def _extras_not_built() -> KeyframeExtras:
