@@ -44,7 +44,7 @@ from datatools.label_groups import Occupancy
 from datatools.nuscenes_source import NuScenesSource
 from datatools.records import Keyframe
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
-from labels.aggregate import SceneAggregate, aggregate_scene, static_rays
+from labels.aggregate import KeyframeBoxes, SceneAggregate, aggregate_scene, static_rays
 from labels.config import OccConfig
 from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
 from labels.extras import (
@@ -246,6 +246,7 @@ class SceneResult:
 
 
 def _peak_rss_mib() -> float:
+    """The process's peak resident memory so far, MiB."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
 
 
@@ -260,7 +261,8 @@ def _occupancy_flags(semantics: np.ndarray, has_lidarseg: bool) -> tuple[dict, d
     return flags, reasons
 
 
-def _skipped_sample(kb, why: str) -> SampleResult:
+def _skipped_sample(kb: KeyframeBoxes, why: str) -> SampleResult:
+    """The record of a keyframe without labels: every flag off, ``why`` as each reason."""
     flags = {f: False for f in SUPERVISION_FLAGS}
     reasons = {f: why for f in SUPERVISION_FLAGS}
     kf = kb.keyframe
@@ -523,5 +525,6 @@ def _write_exports(task: SceneTask, kf: Keyframe, exported: dict) -> dict:
 
 
 def _extras_not_built() -> KeyframeExtras:
+    """What a keyframe's extra label groups are when the build ran with ``extras=False``."""
     return KeyframeExtras(flags={f: False for f in EXTRA_FLAGS},
                           reasons={f: "not built: build-occ ran without the extra label groups" for f in EXTRA_FLAGS})
