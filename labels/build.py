@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -260,9 +260,9 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
 
 def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Path, records: list,
                   options: BuildOptions, *, progress: bool, t_start: float) -> BuildSummary:
-    """:func:`build_occ` once the store's lock is held."""
+    """:func:`build_occ` once the store's lock is held: reuse the finished scenes, run the others,
+    write the manifest."""
     _clean_root(out)
-    workers, executor = options.worker_count, options.executor
     exports, keyframe_limit, extras = options.exports, options.keyframe_limit, options.extras
     source = source_key(src.dataroot, version)
     key = build_key(config, exports, keyframe_limit, extras, source)
@@ -276,8 +276,31 @@ def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Pat
         else:
             tasks.append(SceneTask(str(src.dataroot), version, rec.name, str(out), config, exports, keyframe_limit,
                                    extras, source))
-    n_kf = {rec.name: min(len(rec), keyframe_limit or len(rec)) for rec in records}
-    bar = tqdm(total=sum(n_kf[t.scene] for t in tasks), unit="keyframe", desc="build-occ",
+    keyframes = {rec.name: min(len(rec), keyframe_limit or len(rec)) for rec in records}
+
+    def keep(result: SceneResult) -> None:
+        results[result.scene] = result
+
+    _run_tasks(tasks, options, keyframes, progress, keep)
+
+    listed = _manifest_scenes(src, out, key, {rec.name for rec in records}, results)
+    scenes_requested = None if options.scenes is None else list(options.scenes)
+    manifest = manifest_dict(config, listed, version=version, split=options.split,
+                             scenes_requested=scenes_requested, exports=exports,
+                             keyframe_limit=keyframe_limit, build_key=key, code=code_version(), extras=extras)
+    path = write_manifest(out, manifest)
+    ordered = tuple(results[rec.name] for rec in records if rec.name in results)
+    return BuildSummary(out, path, ordered, time.perf_counter() - t_start, options.worker_count, options.executor,
+                        options.strict)
+
+
+def _run_tasks(tasks: list[SceneTask], options: BuildOptions, keyframes: dict[str, int], progress: bool,
+               on_result: Callable[[SceneResult], None]) -> None:
+    """Run the scene tasks on the chosen executor, with one progress bar over their keyframes
+    (``keyframes``: scene -> keyframes it builds). In this process the bar moves per keyframe,
+    elsewhere per finished scene."""
+    workers = options.worker_count
+    bar = tqdm(total=sum(keyframes[t.scene] for t in tasks), unit="keyframe", desc="build-occ",
                disable=not progress or not tasks, dynamic_ncols=True)
     counted: dict[str, int] = {}
 
@@ -285,26 +308,28 @@ def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Pat
         bar.update(1)
         counted[scene] = counted.get(scene, 0) + 1
 
-    def on_result(result: SceneResult) -> None:
-        results[result.scene] = result
-        bar.update(max(0, n_kf.get(result.scene, 0) - counted.get(result.scene, 0)))
-        counted[result.scene] = n_kf.get(result.scene, 0)
+    def finished(result: SceneResult) -> None:
+        on_result(result)
+        bar.update(max(0, keyframes.get(result.scene, 0) - counted.get(result.scene, 0)))
+        counted[result.scene] = keyframes.get(result.scene, 0)
 
     try:
-        if executor == "ray":
-            run_ray(tasks, on_result, workers, options.ray_address)
+        if options.executor == "ray":
+            run_ray(tasks, finished, workers, options.ray_address)
         elif workers == 1 or len(tasks) <= 1:
             for task in tasks:
-                run_inline([task], on_result, lambda scene=task.scene: tick(scene))
+                run_inline([task], finished, lambda scene=task.scene: tick(scene))
         else:
-            run_process_pool(tasks, workers, on_result)
+            run_process_pool(tasks, workers, finished)
     finally:
         bar.close()
 
-    ordered = [results[rec.name] for rec in records if rec.name in results]
-    # The manifest lists every finished scene of the store with this build key, also those an earlier
-    # run built for another selection, so that building a dataset in parts leaves one whole manifest.
-    selected = {rec.name for rec in records}
+
+def _manifest_scenes(src: NuScenesSource, out: Path, key: str, selected: set[str],
+                     results: dict[str, SceneResult]) -> list[SceneResult]:
+    """The scenes the manifest lists, in dataset order: this run's finished ones and every other
+    finished scene of the store with the same build key, so that building a dataset in parts
+    leaves one whole manifest."""
     listed = []
     for name in src.scene_names():
         if name in selected:
@@ -314,10 +339,4 @@ def _build_locked(config: OccConfig, src: NuScenesSource, version: str, out: Pat
             earlier = _finished(out, name, key)
             if earlier is not None:
                 listed.append(earlier)
-    scenes_requested = None if options.scenes is None else list(options.scenes)
-    manifest = manifest_dict(config, listed, version=version, split=options.split,
-                             scenes_requested=scenes_requested, exports=exports,
-                             keyframe_limit=keyframe_limit, build_key=key, code=code_version(), extras=extras)
-    path = write_manifest(out, manifest)
-    seconds = time.perf_counter() - t_start
-    return BuildSummary(out, path, tuple(ordered), seconds, workers, executor, options.strict)
+    return listed
