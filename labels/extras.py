@@ -350,8 +350,8 @@ class SceneExtras:
             out.decide("map", True)
 
     def _mask_lidar(self, kf: Keyframe) -> np.ndarray:
-        """``mask_lidar`` of a keyframe, grid-shaped bool in its ego frame: the voxels its own scan's
-        rays cross or end in (the ego's own returns cast none), or'ed with the scene's aggregated rays."""
+        """``mask_lidar`` of a keyframe, ``grid.shape`` uint8 in its ego frame: 1 where its own scan's
+        rays cross or end (the ego's own returns cast none), or'ed with the scene's aggregated rays."""
         pts = self.src.load_points(kf.lidar, "lidar")[:, :3]
         own = np.all(np.abs(pts) <= np.asarray(self.config.ego_half_extent), axis=1)
         pts_ego = transform_points(kf.ego_from_lidar, pts[~own])
@@ -365,8 +365,8 @@ class SceneExtras:
         return mask
 
     def _flow(self, index: int, sem: np.ndarray) -> tuple[Optional[np.ndarray], str]:
-        """Per-voxel flow of keyframe ``index`` (``(X, Y, Z, 3)`` metres per keyframe interval, ego
-        frame) from its boxes' motion to the next keyframe (or their velocity), and "" as the reason;
+        """Per-voxel flow of keyframe ``index`` (``(X, Y, Z, 3)`` metres per ``flow.horizon``, ego frame)
+        from its boxes' motion to the next keyframe (or their velocity), and "" as the reason;
         ``(None, reason)`` when no object voxel has a motion estimate."""
         kf = self.keyframes[index]
         now = self.annotations[index].transformed(kf.ego_from_global, "ego").boxes
