@@ -31,7 +31,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 import torch
@@ -494,14 +494,30 @@ def _rows(name: str, tables: tuple, columns: tuple[str, ...], flag: str = "") ->
     return lines
 
 
+_PLAN_COLUMNS = ("1s", "2s", "3s", "avg")
+_FORECAST_COLUMNS = ("1s", "2s", "3s", "mean")
+
+
 def _plan_rows(p: PlanningResult, name: str, flag: str = "") -> list[str]:
     return _rows(name, (("L2 (m) prefix_mean", p.l2_prefix_mean, 1.0), ("L2 (m) at_time", p.l2_at_time, 1.0),
                         ("collision (%) prefix_mean", p.collision_prefix_mean, 100.0),
-                        ("collision (%) at_time", p.collision_at_time, 100.0)), ("1s", "2s", "3s", "avg"), flag)
+                        ("collision (%) at_time", p.collision_at_time, 100.0)), _PLAN_COLUMNS, flag)
 
 
 def _forecast_rows(fc: ForecastResult, name: str, flag: str = "") -> list[str]:
-    return _rows(name, (("mIoU (%)", fc.miou, 100.0), ("IoU (%)", fc.iou, 100.0)), ("1s", "2s", "3s", "mean"), flag)
+    return _rows(name, (("mIoU (%)", fc.miou, 100.0), ("IoU (%)", fc.iou, 100.0)), _FORECAST_COLUMNS, flag)
+
+
+def _section(title: str, columns: tuple[str, ...], rows: Callable[..., list[str]], model: Any, below: bool,
+             baselines: tuple[tuple[str, Any], ...]) -> list[str]:
+    """A per-horizon block: the header, the model's rows (marked when ``below`` its prior), then
+    each baseline that has a result."""
+    lines = [f"{title:<28}" + "".join(f"{c:>8}" for c in columns)]
+    lines += rows(model, "model", _BELOW if below else "")
+    for name, result in baselines:
+        if result is not None:
+            lines += rows(result, name)
+    return lines
 
 
 def _not_above(model: Optional[float], prior: Optional[float], lower_is_better: bool = False) -> bool:
@@ -522,14 +538,11 @@ def format_table(report: EvalReport) -> str:
                      f"training samples ({b.source})")
     p = report.planning
     if p is not None:
-        lines.append(f"{'planning':<28}{'1s':>8}{'2s':>8}{'3s':>8}{'avg':>8}")
         mean = b.plan_command_mean if b is not None else None
         below = mean is not None and _not_above(p.l2_prefix_mean["avg"], mean.l2_prefix_mean["avg"], True)
-        lines += _plan_rows(p, "model", _BELOW if below else "")
-        if mean is not None:
-            lines += _plan_rows(mean, "prior: per-command mean trajectory")
-        if b is not None and b.plan_constant_velocity is not None:
-            lines += _plan_rows(b.plan_constant_velocity, "constant velocity (uses ego state)")
+        lines += _section("planning", _PLAN_COLUMNS, _plan_rows, p, below,
+                          (("prior: per-command mean trajectory", mean),
+                           ("constant velocity (uses ego state)", b.plan_constant_velocity if b is not None else None)))
     for label, occ, prior in (("occupancy (all voxels)", report.occupancy_all,
                                b.occupancy_prior_all if b is not None else None),
                               ("occupancy (mask_camera)", report.occupancy_camera,
@@ -543,15 +556,13 @@ def format_table(report: EvalReport) -> str:
                              f"IoU {_f(prior.iou, 100.0):>6} %")
     fc = report.forecasting
     if fc is not None:
-        lines.append(f"{'4D forecasting':<28}{'1s':>8}{'2s':>8}{'3s':>8}{'mean':>8}")
         prior = b.forecast_prior if b is not None else None
         below = prior is not None and (_not_above(fc.iou["mean"], prior.iou["mean"])
                                        or _not_above(fc.miou["mean"], prior.miou["mean"]))
-        lines += _forecast_rows(fc, "model", _BELOW if below else "")
-        if prior is not None:
-            lines += _forecast_rows(prior, "prior: per-voxel class")
-        if b is not None and b.forecast_copy_paste is not None:
-            lines += _forecast_rows(b.forecast_copy_paste, "Copy&Paste of the present labels (oracle)")
+        lines += _section("4D forecasting", _FORECAST_COLUMNS, _forecast_rows, fc, below,
+                          (("prior: per-voxel class", prior),
+                           ("Copy&Paste of the present labels (oracle)",
+                            b.forecast_copy_paste if b is not None else None)))
     d = report.detection
     if d is not None:
         lines.append(f"{'detection (' + d.gt_source + ' GT)':<28}mAP {_f(d.map, 100.0)} %   NDS {_f(d.nds, 100.0)} %")
