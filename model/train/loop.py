@@ -362,12 +362,14 @@ class _Progress:
 
 @dataclass(frozen=True)
 class _Optimization:
-    """The trained model and what updates it."""
+    """The trained model and what updates it (``params``: its trainable parameters in model order,
+    the set whose gradient norm is clipped)."""
 
     model: nn.Module
     optimizer: torch.optim.AdamW
     scaler: torch.amp.GradScaler
     schedule: CosineSchedule
+    params: tuple[nn.Parameter, ...]
 
     @property
     def use_scaler(self) -> bool:
@@ -444,7 +446,8 @@ def _build_optimization(run: TrainRun, ctx: DistContext) -> _Optimization:
     if run.resume is None and run.model.model.init_from_labels:
         _init_from_training_labels(model, run)
     scaler = torch.amp.GradScaler("cuda", enabled=ctx.device.type == "cuda" and cfg.amp == "fp16")
-    return _Optimization(model, build_optimizer(model, cfg), scaler, _schedule(cfg))
+    params = tuple(p for p in model.parameters() if p.requires_grad)
+    return _Optimization(model, build_optimizer(model, cfg), scaler, _schedule(cfg), params)
 
 
 def _resume(ck: Checkpoint, run: TrainRun, opt: _Optimization, ctx: DistContext, out: Path) -> _Progress:
@@ -500,8 +503,7 @@ def _optimizer_step(run: TrainRun, ctx: DistContext, opt: _Optimization, ddp_mod
     bad = any_rank(local_bad, ctx.device) if ctx.distributed else local_bad
     if opt.use_scaler:
         opt.scaler.unscale_(opt.optimizer)
-    params = [p for p in opt.model.parameters() if p.requires_grad]
-    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(opt.params, cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
     # With fp16 an infinite norm is the scaler's business (it skips and lowers the scale).
     bad = bad or (not math.isfinite(grad_norm) and not opt.use_scaler)
     if bad:
