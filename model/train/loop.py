@@ -311,13 +311,15 @@ class _Window:
         self.samples += samples
         self.grad_norm = grad_norm if math.isfinite(grad_norm) else self.grad_norm
 
-    def reduced(self, device: torch.device) -> tuple[float, np.ndarray, np.ndarray, float, int]:
+    def reduced(self, device: torch.device) -> tuple[float, np.ndarray, np.ndarray, float]:
+        """Summed over ranks: (mean total loss per step, per-term sample-weighted loss sums, per-term
+        samples, samples)."""
         t = torch.tensor([self.loss_sum, float(self.steps), self.samples, *self.term_sums, *self.term_samples],
                          dtype=torch.float64, device=device)
         t = all_reduce_sum(t).cpu().numpy()
         k = len(LOSS_TERMS)
         ranks_steps = max(t[1], 1.0)
-        return float(t[0] / ranks_steps), t[3:3 + k], t[3 + k:], float(t[2]), int(self.steps)
+        return float(t[0] / ranks_steps), t[3:3 + k], t[3 + k:], float(t[2])
 
 
 def train(run: TrainRun) -> TrainSummary:
@@ -562,7 +564,7 @@ class _RunLog:
     def write(self, window: _Window, step: int, lr: float, skipped: int, time_s: float) -> float:
         """Reduce the window over ranks and log it; returns its mean total loss."""
         elapsed = time.perf_counter() - window.start
-        loss_mean, term_sums, term_samples, samples, _ = window.reduced(self.ctx.device)
+        loss_mean, term_sums, term_samples, samples = window.reduced(self.ctx.device)
         if self.file is None:
             return loss_mean
         record = {"step": step, "loss": loss_mean, "lr": lr, "grad_norm": window.grad_norm,
