@@ -24,7 +24,7 @@ DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
 """Valid ``model.backbone.dcn_impl`` values (see :mod:`model.nn.deform_conv`)."""
 
 __all__ = [
-    "BackboneConfig", "FPNConfig", "EncoderConfig", "TemporalConfig", "SplatConfig", "HeadsConfig",
+    "BackboneConfig", "FPNConfig", "EncoderConfig", "TemporalConfig", "LifterConfig", "SplatConfig", "HeadsConfig",
     "ModelConfig", "LossConfig", "GaussianADConfig", "tiny_config", "paper_config", "build_config",
     "preset_names", "config_to_dict", "config_from_dict", "OverrideValue", "DCN_IMPLS",
 ]
@@ -137,6 +137,27 @@ class SplatConfig:
 
 
 @dataclass(frozen=True)
+class LifterConfig:
+    """Gaussians lifted from the images by a per-pixel depth distribution (:mod:`model.nn.lifter`).
+
+    Attributes:
+        enabled: add one Gaussian per feature cell of every camera (on top of the ``num_gaussians``
+            learnable ones), placed at the cell's predicted depth with the cell's predicted class.
+        level: the FPN level the depth head reads and the Gaussians are lifted from (0: the finest).
+        depth_min / depth_max: metres, the range of the depth bins (linear-increasing).
+        depth_bins: number of depth bins.
+        init_opacity: opacity of a lifted Gaussian before training (its residual starts at 0).
+    """
+
+    enabled: bool = False
+    level: int = 0
+    depth_min: float = 1.0
+    depth_max: float = 60.0
+    depth_bins: int = 48
+    init_opacity: float = 0.5
+
+
+@dataclass(frozen=True)
 class HeadsConfig:
     """Sparse neck, perception, motion, flow and planning heads.
 
@@ -158,6 +179,8 @@ class HeadsConfig:
             False predicts the flow from the Gaussians alone.
         plan_from_future: the planner reads the flowed Gaussians ``r^{T+1..T+F}`` and refines its
             waypoints from them (the paper's Eq. 8 / Fig. 2); False keeps the first-pass plan.
+        det_queries_from_tokens: the agent queries start at the highest-scoring BEV tokens of a
+            per-token class head (two-stage, :mod:`model.nn.detection`; needs ``loss.det_token_weight``).
         plan_velocity_base: the planner predicts its deviation from the constant-velocity
             extrapolation of the ego history (needs ``use_ego_history``; not in the paper).
     """
@@ -178,6 +201,7 @@ class HeadsConfig:
     flow_from_plan: bool = True
     plan_from_future: bool = True
     plan_velocity_base: bool = False
+    det_queries_from_tokens: bool = False
 
 
 @dataclass(frozen=True)
@@ -191,7 +215,8 @@ class ModelConfig:
         grid: the grid occupancy is predicted on (same range as ``label_grid``; its voxel must be an
             integer multiple of the label voxel, labels are pooled to it, see :mod:`model.losses.label_pool`).
         label_grid: the grid of the label store (the batch's occupancy arrays).
-        num_gaussians: Gaussians per sample.
+        num_gaussians: learnable (anchor) Gaussians per sample; the lifter, when enabled, adds
+            ``num_cameras * h * w`` more (one per feature cell of its FPN level).
         embed_dim: feature width of Gaussians, FPN and queries.
         scale_min / scale_max: bounds (m) of a Gaussian's standard deviations.
         init_scale: initial standard deviation (m).
@@ -225,6 +250,7 @@ class ModelConfig:
     fpn: FPNConfig = field(default_factory=FPNConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     temporal: TemporalConfig = field(default_factory=TemporalConfig)
+    lifter: LifterConfig = field(default_factory=LifterConfig)
     splat: SplatConfig = field(default_factory=SplatConfig)
     heads: HeadsConfig = field(default_factory=HeadsConfig)
 
@@ -235,6 +261,13 @@ class LossConfig:
 
     Attributes:
         occ_weight / occ_lovasz_weight: occupancy cross-entropy and Lovász-softmax.
+        occ_aux_weight: the same cross-entropy (and Lovász when ``occ_lovasz_weight`` is set) on the
+            Gaussians after every encoder block but the last, and on the lifted start
+            (GaussianFormer's ``apply_loss_type='all'``): every block learns to draw the scene.
+        depth_weight: cross-entropy of the lifter's depth bins against the nearest LiDAR point of
+            each feature cell (the ``camera_depth`` label group; :mod:`model.losses.depth_loss`).
+        depth_semantic_weight: cross-entropy of the lifter's per-cell classes against that point's
+            lidarseg class.
         occ_class_weights: cross-entropy weights of the 17 predicted classes in the order
             ``1..16, empty`` (current and future occupancy); empty tuple: derived from the training
             shards' label counts when ``occ_class_weights_from_labels`` is set, else all 1.
@@ -244,6 +277,8 @@ class LossConfig:
         use_camera_mask: restrict occupancy losses to ``mask_camera`` where the sample has one.
         det_cls_weight / det_box_weight: detection focal and L1 terms.
         det_velocity_weight: weight of the velocity components inside the box L1.
+        det_token_weight: focal loss of the BEV tokens' class heatmap (the token nearest each box
+            centre is positive for its class) when ``heads.det_queries_from_tokens`` is on.
         map_cls_weight / map_pts_weight: vector-map focal and point terms.
         motion_weight / motion_cls_weight: winner-takes-all regression and mode classification.
         plan_weight: trajectory L1 (GenAD's planning regression); plan_yaw_weight scales its yaw part.
@@ -265,12 +300,16 @@ class LossConfig:
 
     occ_weight: float = 1.0
     occ_lovasz_weight: float = 1.0
+    occ_aux_weight: float = 0.0
+    depth_weight: float = 0.0
+    depth_semantic_weight: float = 0.0
     occ_class_weights: tuple[float, ...] = ()
     occ_class_weights_from_labels: bool = True
     use_camera_mask: bool = True
     det_cls_weight: float = 2.0
     det_box_weight: float = 0.25
     det_velocity_weight: float = 0.2
+    det_token_weight: float = 0.0
     map_cls_weight: float = 2.0
     map_pts_weight: float = 5.0
     motion_weight: float = 0.2
@@ -410,6 +449,15 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
                 break
     if m.encoder.num_blocks < 1 or not 0 <= m.temporal.after_block < m.encoder.num_blocks:
         problems.append("model.temporal.after_block must index an encoder block")
+    lf = m.lifter
+    if lf.enabled and not 0 <= lf.level < m.fpn.num_levels:
+        problems.append(f"model.lifter.level must index an FPN level (0..{m.fpn.num_levels - 1}), got {lf.level}")
+    if not 0 < lf.depth_min < lf.depth_max or lf.depth_bins < 2:
+        problems.append("model.lifter needs 0 < depth_min < depth_max and depth_bins >= 2")
+    if not 0 < lf.init_opacity < 1:
+        problems.append("model.lifter.init_opacity must lie in (0, 1)")
+    if (cfg.loss.depth_weight or cfg.loss.depth_semantic_weight) and not lf.enabled:
+        problems.append("loss.depth_weight and loss.depth_semantic_weight need model.lifter.enabled")
     if m.temporal.history_frames < 0:
         problems.append("model.temporal.history_frames must be >= 0")
     if m.splat.cutoff_sigma <= 0 or m.splat.max_radius < 0 or m.splat.chunk_pairs < 1:
@@ -419,6 +467,9 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append(f"model.heads.map_range must be (xmin, ymin, xmax, ymax), got {h.map_range}")
     if min(h.num_agent_queries, h.num_map_queries, h.num_modes, h.future_steps, h.map_points) < 1:
         problems.append("model.heads query, mode, step and point counts must be positive")
+    if h.det_queries_from_tokens != (cfg.loss.det_token_weight > 0):
+        problems.append("model.heads.det_queries_from_tokens and loss.det_token_weight > 0 go together "
+                        "(the token class head is trained only by that term)")
     if h.plan_velocity_base and not h.use_ego_history:
         problems.append("model.heads.plan_velocity_base needs model.heads.use_ego_history")
     if any(k < 1 or k > h.future_steps for k in cfg.loss.future_loss_steps):

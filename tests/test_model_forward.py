@@ -35,7 +35,7 @@ def tiny_step():
 
 def test_every_parameter_gets_a_finite_gradient(tiny_step):
     cfg, model, _, _, losses = tiny_step
-    assert all(t.samples == 1 for name, t in losses.terms() if name != "flow")   # flow: weight 0
+    assert all(t.samples == 1 for _, t in losses.terms() if t.weight)   # every term switched on (flow: weight 0)
     assert torch.isfinite(losses.total)
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert not missing, missing

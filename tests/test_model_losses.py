@@ -28,8 +28,8 @@ from model.nn.occupancy import NUM_OCC_CHANNELS, occupancy_log_probs
 
 # flag -> the terms it gates
 _GATES = {
-    "occupancy": ("occupancy", "occupancy_lovasz"),
-    "detection": ("detection_cls", "detection_box"),
+    "occupancy": ("occupancy", "occupancy_lovasz", "occupancy_aux"),
+    "detection": ("detection_cls", "detection_box", "detection_tokens"),
     "map": ("map_cls", "map_points"),
     "motion": ("motion", "motion_cls"),
     "planning": ("planning",),
@@ -44,7 +44,9 @@ pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 def run():
     cfg = build_config("tiny", {"model.num_gaussians": "1024", "model.label_grid.voxel_size": "1,1,1",
                                 "model.grid.voxel_size": "2,2,2", "model.image_size": "64,96",
-                                "loss.flow_weight": "0.1", "loss.future_lovasz_weight": "0.5"})
+                                "loss.flow_weight": "0.1", "loss.future_lovasz_weight": "0.5",
+                                "model.lifter.enabled": "true", "loss.occ_aux_weight": "0.5",
+                                "model.heads.det_queries_from_tokens": "true", "loss.det_token_weight": "1"})
     torch.manual_seed(0)
     model = build_model(cfg).train()
     batch = make_synthetic_batch(cfg, batch_size=2, seed=7)

@@ -18,7 +18,7 @@ from model.losses.focal import focal_cost, sigmoid_focal_loss
 from model.losses.matching import hungarian_match
 from model.nn.detection import DetectionOutput
 
-__all__ = ["BoxMatch", "match_boxes", "detection_loss_sample", "box_targets"]
+__all__ = ["BoxMatch", "match_boxes", "detection_loss_sample", "box_targets", "token_heatmap_loss_sample"]
 
 
 @dataclass(frozen=True)
@@ -81,3 +81,31 @@ def detection_loss_sample(det: DetectionOutput, b: int, match: BoxMatch, gt_boxe
     return cls, box
 
 
+
+
+def token_heatmap_loss_sample(det: DetectionOutput, b: int, gt_boxes: Tensor, gt_labels: Tensor, valid: Tensor,
+                              reach: float, alpha: float, gamma: float) -> Tensor:
+    """Focal loss of sample ``b``'s BEV-token class logits, divided by ``max(positives, 1)``.
+
+    The real token nearest (in x, y) to each valid box centre is positive for the box's class, if it
+    lies within ``reach`` metres; every other (token, class) pair is negative.
+
+    Args:
+        det: a head output with ``token_logits`` (``heads.det_queries_from_tokens``).
+        gt_boxes: ``(Nmax, 7)``; gt_labels: ``(Nmax,)`` detection classes; valid: ``(Nmax,)`` bool.
+        reach: metres (the token spacing, about).
+    """
+    if det.token_logits is None:
+        raise ValueError("the detection head has no token logits (heads.det_queries_from_tokens is off)")
+    mask = det.token_mask[b]
+    logits = det.token_logits[b][mask]
+    target = torch.zeros_like(logits)
+    slots = torch.nonzero(valid & (gt_labels >= 0), as_tuple=False)[:, 0]
+    pos = 0
+    if slots.numel() and logits.shape[0]:
+        dist = torch.cdist(gt_boxes[slots, :2].float(), det.token_positions[b][mask][:, :2].float())   # (K, M)
+        near, idx = dist.min(dim=1)
+        ok = near <= reach
+        target[idx[ok], gt_labels[slots][ok]] = 1.0
+        pos = int(target.sum())
+    return sigmoid_focal_loss(logits, target, alpha, gamma).sum() / float(max(pos, 1))

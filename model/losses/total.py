@@ -11,7 +11,9 @@ term                   what                                                    c
 =====================  ======================================================  ========================
 occupancy              weighted CE on the current occupancy                    ``occupancy``
 occupancy_lovasz       Lovász-softmax on it                                    ``occupancy``
+occupancy_aux          both on the lifted start and every block but the last   ``occupancy``
 detection_cls / _box   focal / L1 after Hungarian matching                     ``detection`` (box: >0 boxes)
+detection_tokens       focal on the BEV tokens' class heatmap (two-stage)      ``detection``
 map_cls / map_points   focal / permutation-invariant L1                        ``map``
 motion / motion_cls    winner-takes-all L1 / mode CE                           ``motion`` and a matched
                                                                                box with a future
@@ -39,7 +41,12 @@ from torch import Tensor
 from datatools.errors import DataError
 from model.config import GaussianADConfig
 from model.data.batch import Batch
-from model.losses.detection_loss import BoxMatch, detection_loss_sample, match_boxes
+from model.losses.detection_loss import (
+    BoxMatch,
+    detection_loss_sample,
+    match_boxes,
+    token_heatmap_loss_sample,
+)
 from model.losses.flow_loss import flow_loss_sample
 from model.losses.label_pool import pool_factor, pool_labels
 from model.losses.map_loss import map_loss_sample
@@ -103,16 +110,23 @@ _Values = dict[str, list[Tensor]]
 """Per-sample values of the terms a group computes, by term name."""
 
 
-def _current_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
-    """Cross-entropy and Lovász on the current occupancy, inside ``mask_camera`` where asked."""
+def _occupancy_targets(x: _Inputs) -> tuple[Tensor, Tensor, Tensor]:
+    """The samples with occupancy ``(S,)`` and their labels and valid voxels on the prediction grid,
+    inside ``mask_camera`` where asked."""
     lc, batch, sup = x.cfg.loss, x.batch, x.batch.supervision
-    values: _Values = {"occupancy": [], "occupancy_lovasz": []}
     use_cam = sup.mask_camera & lc.use_camera_mask
     valid = torch.where(use_cam[:, None, None, None], batch.mask_camera, torch.ones_like(batch.mask_camera))
     labels, pvalid = pool_labels(batch.occ_semantics, valid, x.pool)
     sel = torch.nonzero(sup.occupancy, as_tuple=False)[:, 0]
-    occ = occupancy_loss(x.output.occ_log_probs[sel], labels[sel], pvalid[sel], x.class_weights,
-                         bool(lc.occ_lovasz_weight))
+    return sel, labels[sel], pvalid[sel]
+
+
+def _current_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
+    """Cross-entropy and Lovász on the current occupancy, inside ``mask_camera`` where asked."""
+    lc = x.cfg.loss
+    values: _Values = {"occupancy": [], "occupancy_lovasz": []}
+    sel, labels, pvalid = _occupancy_targets(x)
+    occ = occupancy_loss(x.output.occ_log_probs[sel], labels, pvalid, x.class_weights, bool(lc.occ_lovasz_weight))
     for i in range(sel.numel()):
         if bool(occ.has[i]):
             values["occupancy"].append(occ.ce[i])
@@ -120,11 +134,31 @@ def _current_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
     return values
 
 
+def _auxiliary_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
+    """The current occupancy loss (cross-entropy, plus Lovász when it is on) on every intermediate
+    Gaussian set (the lifted start, each block but the last): per sample, the mean over the sets."""
+    lc = x.cfg.loss
+    values: _Values = {"occupancy_aux": []}
+    if not x.output.intermediate:
+        return values
+    sel, labels, pvalid = _occupancy_targets(x)
+    per_sample: list[list[Tensor]] = [[] for _ in range(sel.numel())]
+    for stage in x.output.intermediate:
+        occ = occupancy_loss(_splat_log_probs(_take(stage, sel), x.cfg), labels, pvalid, x.class_weights,
+                             bool(lc.occ_lovasz_weight))
+        for j in range(sel.numel()):
+            if bool(occ.has[j]):
+                per_sample[j].append(occ.ce[j] + (occ.lovasz[j] if lc.occ_lovasz_weight else 0.0))
+    values["occupancy_aux"] = [torch.stack(v).mean() for v in per_sample if v]
+    return values
+
+
 def _detection_and_motion(x: _Inputs, active: frozenset[str]) -> _Values:
     """Detection focal / box L1 and motion WTA / mode CE; both share one Hungarian assignment."""
     lc, batch, sup, out = x.cfg.loss, x.batch, x.batch.supervision, x.output
-    values: _Values = {"detection_cls": [], "detection_box": [], "motion": [], "motion_cls": []}
-    need_det = bool(active & {"detection_cls", "detection_box"})
+    values: _Values = {"detection_cls": [], "detection_box": [], "detection_tokens": [], "motion": [],
+                       "motion_cls": []}
+    need_det = bool(active & {"detection_cls", "detection_box", "detection_tokens"})
     need_motion = bool(active & {"motion", "motion_cls"})
     valid_boxes = batch.gt_box_mask & (batch.gt_labels >= 0)
     for i in range(batch.batch_size):
@@ -141,6 +175,11 @@ def _detection_and_motion(x: _Inputs, active: frozenset[str]) -> _Values:
             values["detection_cls"].append(cls)
             if match.num_targets:
                 values["detection_box"].append(box)
+            if "detection_tokens" in active:
+                reach = 4.0 * x.cfg.model.heads.neck_voxel_size      # the neck's token spacing (stride 4)
+                values["detection_tokens"].append(token_heatmap_loss_sample(
+                    out.detection, i, batch.gt_boxes[i], batch.gt_labels[i], valid_boxes[i], reach,
+                    lc.focal_alpha, lc.focal_gamma))
         if want_motion:
             mot = motion_loss_sample(out.motion, i, match, batch.gt_boxes[i], batch.gt_future[i],
                                      batch.gt_future_mask[i])
@@ -269,8 +308,10 @@ class TermSpec:
 LOSS_TERMS: tuple[TermSpec, ...] = (
     TermSpec("occupancy", "occ_weight", "occupancy", _current_occupancy),
     TermSpec("occupancy_lovasz", "occ_lovasz_weight", "occupancy", _current_occupancy),
+    TermSpec("occupancy_aux", "occ_aux_weight", "occupancy", _auxiliary_occupancy),
     TermSpec("detection_cls", "det_cls_weight", "detection", _detection_and_motion),
     TermSpec("detection_box", "det_box_weight", "detection", _detection_and_motion),
+    TermSpec("detection_tokens", "det_token_weight", "detection", _detection_and_motion),
     TermSpec("map_cls", "map_cls_weight", "map", _vector_map),
     TermSpec("map_points", "map_pts_weight", "map", _vector_map),
     TermSpec("motion", "motion_weight", "motion", _detection_and_motion),

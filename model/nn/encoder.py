@@ -191,7 +191,7 @@ class DeformableCrossAttention(nn.Module):
 class GaussianRefinement(nn.Module):
     """MLP refinement of the Gaussian properties from ``f + e``.
 
-    Updates (the last layer starts at zero, so a fresh block passes the Gaussians through):
+    Updates (the last layer starts near zero, so a fresh block nearly passes the Gaussians through):
     mean ``+= max_delta · tanh(Δμ)`` then clamped inside the grid range; scale and opacity residual
     in logit space of their bounded ranges; rotation ``normalize(q + Δq)``; semantic logits ``+= Δs``.
     """
@@ -203,7 +203,10 @@ class GaussianRefinement(nn.Module):
         out = 3 + 3 + 4 + 1 + NUM_SEMANTIC_CLASSES
         self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim),
                                  nn.ReLU(inplace=True), nn.Linear(dim, out))
-        nn.init.zeros_(self.mlp[-1].weight)
+        # Near zero, not zero: a fresh block almost passes the Gaussians through, yet the loss
+        # reaches the cross-attention and the images behind it from the first step (with exact zeros
+        # the property updates hide everything upstream until this layer has moved).
+        nn.init.normal_(self.mlp[-1].weight, std=1e-3)
         nn.init.zeros_(self.mlp[-1].bias)
 
     def forward(self, gs: GaussianSet, q: Tensor, features: Tensor) -> GaussianSet:

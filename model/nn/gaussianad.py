@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import replace
+from typing import Optional
 
 import numpy as np
 import torch
@@ -34,7 +35,14 @@ from model.nn.encoder import EncoderBlock
 from model.nn.flow import FlowHead, future_representations
 from model.nn.fpn import FPN
 from model.nn.future import to_planned_frames
-from model.nn.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet, anchors_from_prior, uniform_unit_means
+from model.nn.gaussians import (
+    NUM_SEMANTIC_CLASSES,
+    GaussianSet,
+    anchors_from_prior,
+    cat_gaussians,
+    uniform_unit_means,
+)
+from model.nn.lifter import DepthLifter, LiftOutput
 from model.nn.map_head import MapHead
 from model.nn.motion import MotionHead
 from model.nn.neck import SparseNeck
@@ -75,6 +83,7 @@ class GaussianAD(nn.Module):
         self.anchor_semantics = nn.Parameter(0.1 * torch.randn(n, NUM_SEMANTIC_CLASSES))
         self.anchor_features = nn.Parameter(torch.zeros(n, d))
         self.embed = GaussianEmbed(d, m.grid)
+        self.lifter = DepthLifter(d, m.lifter, m.grid, m.scale_min, m.scale_max) if m.lifter.enabled else None
         self.blocks = nn.ModuleList([
             EncoderBlock(d, m.encoder, m.grid, m.num_cameras, m.fpn.num_levels, m.scale_min, m.scale_max)
             for _ in range(m.encoder.num_blocks)])
@@ -83,7 +92,8 @@ class GaussianAD(nn.Module):
         h = m.heads
         drop = m.encoder.dropout
         self.neck = SparseNeck(d, m.grid, h.neck_voxel_size)
-        self.detection = DetectionHead(d, m.grid, h.num_agent_queries, h.decoder_layers, h.num_heads, drop)
+        self.detection = DetectionHead(d, m.grid, h.num_agent_queries, h.decoder_layers, h.num_heads, drop,
+                                       h.det_queries_from_tokens)
         self.map_head = MapHead(d, m.grid, h.num_map_queries, h.map_points, h.map_range, h.decoder_layers,
                                 h.num_heads, drop)
         self.motion = MotionHead(d, m.grid, h.num_modes, h.future_steps, h.num_heads, drop)
@@ -171,16 +181,29 @@ class GaussianAD(nn.Module):
 
     def encode(self, images: Tensor, img_from_ego: Tensor, history: tuple[TemporalFrame, ...]) -> GaussianSet:
         """Images ``(B, C, 3, H, W)`` + projections ``(B, C, 4, 4)`` -> the scene Gaussians r^T."""
-        b, c = images.shape[:2]
+        return self._encode(images, img_from_ego, history, keep_intermediate=False)[0]
+
+    def _encode(self, images: Tensor, img_from_ego: Tensor, history: tuple[TemporalFrame, ...],
+                keep_intermediate: bool) -> tuple[GaussianSet, Optional[LiftOutput], tuple[GaussianSet, ...]]:
+        """:meth:`encode`, also returning the lifter's output and (``keep_intermediate``) the Gaussians
+        before the first block and after every block but the last."""
+        b = images.shape[0]
         hw = (int(images.shape[-2]), int(images.shape[-1]))
         feats = self.fpn(self.backbone(images.flatten(0, 1)))
         gs = self.initial_gaussians(b)
+        lift = None
+        if self.lifter is not None:
+            lifted, lift = self.lifter(feats[self.cfg.model.lifter.level], img_from_ego, hw)
+            gs = cat_gaussians([gs, lifted])
+        stages: list[GaussianSet] = [gs] if keep_intermediate else []
         for i, block in enumerate(self.blocks):
             gs = block(gs, self.embed, feats, img_from_ego, hw)
             if i == self.cfg.model.temporal.after_block:
                 fused = self.temporal(gs.features, gs.means, history)
                 gs = replace(gs, features=self.temporal_norm(gs.features + fused))
-        return gs
+            if keep_intermediate and i < len(self.blocks) - 1:
+                stages.append(gs)
+        return gs, lift, tuple(stages)
 
     @torch.no_grad()
     def future_reference(self, images: Tensor, img_from_ego: Tensor, valid: Tensor) -> FutureReference:
@@ -201,7 +224,8 @@ class GaussianAD(nn.Module):
         m = self.cfg.model
         b = batch.batch_size
         history = advance_history(prev_state, batch.prev_ego_from_ego, batch.is_first, b, batch.prev_tokens)
-        gs = self.encode(batch.images, batch.img_from_ego, history)
+        keep = self.training and self.cfg.loss.occ_aux_weight > 0
+        gs, lift, intermediate = self._encode(batch.images, batch.img_from_ego, history, keep)
         state = self._next_state(history, gs, batch.tokens)
         if not self.training and m.prune_ratio > 0:
             gs = prune_gaussians(gs, m.prune_ratio)
@@ -238,7 +262,7 @@ class GaussianAD(nn.Module):
                                torch.softmax(motion.mode_logits, dim=-1)),
             map_elements=DecodedMap(map_out.points, mprob.values, mprob.indices),
             waypoints=plan.waypoints, future_current=future_current, future_planned=future_planned,
-            future_occupancy=future_occ, state=state, grid=m.grid,
+            future_occupancy=future_occ, state=state, grid=m.grid, lift=lift, intermediate=intermediate,
         )
 
     def _next_state(self, history: tuple[TemporalFrame, ...], gs: GaussianSet, tokens: list[str]) -> TemporalState:

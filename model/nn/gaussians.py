@@ -31,7 +31,7 @@ from model.nn.quaternion import (
     quaternion_to_matrix,
 )
 
-__all__ = ["GaussianSet", "NUM_SEMANTIC_CLASSES", "uniform_unit_means", "PriorAnchors", "anchors_from_prior"]
+__all__ = ["GaussianSet", "cat_gaussians", "NUM_SEMANTIC_CLASSES", "uniform_unit_means", "PriorAnchors", "anchors_from_prior"]
 
 NUM_SEMANTIC_CLASSES = len(SEMANTIC_CLASSES)
 """Gaussian semantic channels: occupancy ids 1..16 (channel ``c`` is id ``c + 1``)."""
@@ -117,6 +117,12 @@ class GaussianSet:
     def detach(self) -> GaussianSet:
         return GaussianSet(self.means.detach(), self.scales.detach(), self.rotations.detach(),
                            self.opacities.detach(), self.semantics.detach(), self.features.detach())
+
+
+def cat_gaussians(sets: list[GaussianSet]) -> GaussianSet:
+    """The Gaussians of several sets of one batch, side by side: ``(B, N_1 + N_2 + ..., ...)``."""
+    names = ("means", "scales", "rotations", "opacities", "semantics", "features")
+    return GaussianSet(*(torch.cat([getattr(g, n) for g in sets], dim=1) for n in names))
 
 
 def _at_least_fp32(x: Tensor) -> Tensor:

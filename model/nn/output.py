@@ -11,6 +11,7 @@ from datatools.grid import GridSpec
 from model.nn.detection import DetectionOutput
 from model.nn.flow import FlowOutput
 from model.nn.gaussians import GaussianSet
+from model.nn.lifter import LiftOutput
 from model.nn.map_head import MapOutput
 from model.nn.motion import MotionOutput
 from model.nn.planning import PlanOutput
@@ -72,6 +73,10 @@ class ModelOutput:
             frame (4D forecasting); computed in eval mode only, None while training.
         state: temporal state to pass as ``prev_state`` for the next keyframe of the same scenes.
         grid: the prediction grid.
+        lift: the lifter's per-cell depth and class predictions (None without a lifter).
+        intermediate: while training with ``loss.occ_aux_weight``, the Gaussians before the first
+            encoder block and after every block but the last (what the auxiliary occupancy loss
+            splats); empty otherwise.
     """
 
     gaussians: GaussianSet
@@ -90,3 +95,5 @@ class ModelOutput:
     future_occupancy: Optional[Tensor]
     state: TemporalState
     grid: GridSpec
+    lift: Optional[LiftOutput] = None
+    intermediate: tuple[GaussianSet, ...] = ()

@@ -1,0 +1,142 @@
+"""Gaussians lifted from the images: a per-pixel depth distribution places them on the surfaces seen.
+
+The paper starts every Gaussian from a learnable uniform set, so what a camera sees must reach the
+scene through the cross-attention and a refinement that starts at zero; on a small budget the
+Gaussians then stay where they started. GaussianFormer-2 places Gaussians where a depth estimate puts
+them instead. :class:`DepthLifter` does that from one FPN level: per feature cell of every camera,
+
+    depth logits (``bins``) ─softmax─▶ expected depth z        semantic logits (16)
+    scale / opacity residuals (3 + 1)                           a query feature (Linear of the cell's)
+
+and one Gaussian at ``ego_from_img · (u z, v z, z, 1)`` (the cell centre's ray at depth ``z``), its
+standard deviation half the cell's footprint at that depth (clamped to the model's scale bounds, then
+the learned residual), its class the cell's semantic logits. The expected depth keeps the means
+differentiable, so the occupancy loss reaches the depth head and the backbone on the first step; the
+depth bins can also be supervised directly by LiDAR (:mod:`model.losses.depth_loss`).
+
+Depth bins are linear-increasing (LID, as BEVDepth / CaDDN): bin ``k`` of ``D`` starts at
+``d_min + (d_max - d_min) · k (k + 1) / (D (D + 1))``, so near ranges get fine bins.
+Pixel convention: ``(u, v)`` = column, row, pixel centres at integers (``model.data.batch``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from datatools.grid import GridSpec
+from model.config import LifterConfig
+from model.nn.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet
+from model.nn.quaternion import full_precision
+
+__all__ = ["DepthLifter", "LiftOutput", "depth_bin_edges", "cell_centres"]
+
+
+@dataclass(frozen=True)
+class LiftOutput:
+    """What the lifter predicted, per camera and feature cell (for the depth losses and pictures).
+
+    Attributes:
+        depth_logits: ``(B, C, D, h, w)`` logits over the depth bins.
+        semantic_logits: ``(B, C, 16, h, w)`` logits over occupancy ids 1..16.
+        depth: ``(B, C, h, w)`` expected depth (m, along the optical axis).
+        stride: ``(sy, sx)`` pixels per feature cell of the input image.
+    """
+
+    depth_logits: Tensor
+    semantic_logits: Tensor
+    depth: Tensor
+    stride: tuple[float, float]
+
+
+def depth_bin_edges(cfg: LifterConfig, device: torch.device | str = "cpu") -> Tensor:
+    """``(D + 1,)`` float32 linear-increasing bin edges from ``depth_min`` to ``depth_max`` (m)."""
+    k = torch.arange(cfg.depth_bins + 1, dtype=torch.float32, device=device)
+    return cfg.depth_min + (cfg.depth_max - cfg.depth_min) * k * (k + 1) / (cfg.depth_bins * (cfg.depth_bins + 1))
+
+
+def cell_centres(h: int, w: int, stride: tuple[float, float], device: torch.device | str = "cpu") -> Tensor:
+    """``(h * w, 2)`` float32 pixel coordinates ``(u, v)`` of the feature cells' centres, row-major."""
+    sy, sx = stride
+    v = (torch.arange(h, dtype=torch.float32, device=device) + 0.5) * sy - 0.5
+    u = (torch.arange(w, dtype=torch.float32, device=device) + 0.5) * sx - 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    return torch.stack([uu.reshape(-1), vv.reshape(-1)], dim=-1)
+
+
+class DepthLifter(nn.Module):
+    """One Gaussian per feature cell and camera, placed by a predicted depth (module docstring).
+
+    Shapes: ``forward(feat (B*C, D_f, h, w), img_from_ego (B, C, 4, 4), image_hw) ->
+    (GaussianSet with C*h*w Gaussians per sample, LiftOutput)``.
+    """
+
+    def __init__(self, dim: int, cfg: LifterConfig, grid: GridSpec, scale_min: float, scale_max: float) -> None:
+        super().__init__()
+        self.cfg, self.grid = cfg, grid
+        self.scale_min, self.scale_max = scale_min, scale_max
+        self.num_out = cfg.depth_bins + NUM_SEMANTIC_CLASSES + 3 + 1
+        self.head = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.GroupNorm(min(8, dim), dim),
+                                  nn.ReLU(inplace=True), nn.Conv2d(dim, self.num_out, 1))
+        self.feature_proj = nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim))
+        edges = depth_bin_edges(cfg)
+        self.register_buffer("bin_centres", 0.5 * (edges[1:] + edges[:-1]), persistent=False)
+
+    def forward(self, feat: Tensor, img_from_ego: Tensor, image_hw: tuple[int, int]) -> tuple[GaussianSet, LiftOutput]:
+        b, c = img_from_ego.shape[:2]
+        _, d_feat, h, w = feat.shape
+        stride = (image_hw[0] / h, image_hw[1] / w)
+        out = self.head(feat).float().reshape(b, c, self.num_out, h, w)
+        nb = self.cfg.depth_bins
+        depth_logits = out[:, :, :nb]
+        semantic_logits = out[:, :, nb:nb + NUM_SEMANTIC_CLASSES]
+        scale_res = out[:, :, nb + NUM_SEMANTIC_CLASSES:nb + NUM_SEMANTIC_CLASSES + 3]
+        opacity_res = out[:, :, -1]
+        depth = (torch.softmax(depth_logits, dim=2) * self.bin_centres[None, None, :, None, None]).sum(2)
+        means, per_pixel = _lift(img_from_ego, depth.reshape(b, c, h * w), (h, w), stride)   # (B, C, hw, 3)
+        lo, hi = means.new_tensor(self.grid.range_min), means.new_tensor(self.grid.range_max)
+        # A cell whose surface lies outside the grid (the sky, far buildings) draws nothing: its
+        # Gaussian is kept (fixed N) but transparent, and its mean is held inside the range so the
+        # sparse self-encoding can voxelize it.
+        inside = ((means >= lo) & (means < hi)).all(-1).to(means.dtype)
+        means = torch.maximum(torch.minimum(means, hi - 1e-3), lo + 1e-3)
+        footprint = 0.5 * depth.reshape(b, c, h * w) * per_pixel * max(stride)
+        span = self.scale_max - self.scale_min
+        u = ((footprint - self.scale_min) / span).clamp(1e-3, 1 - 1e-3)
+        res = scale_res.reshape(b, c, 3, h * w).transpose(2, 3)
+        scales = self.scale_min + span * torch.sigmoid(torch.logit(u)[..., None] + res)
+        init = torch.logit(torch.tensor(self.cfg.init_opacity))
+        opacities = torch.sigmoid(init + opacity_res.reshape(b, c, h * w)) * inside
+        semantics = semantic_logits.reshape(b, c, NUM_SEMANTIC_CLASSES, h * w).transpose(2, 3)
+        cells = feat.reshape(b, c, d_feat, h * w).transpose(2, 3)
+        features = self.feature_proj(cells.to(self.feature_proj[0].weight.dtype))
+        n = c * h * w
+        rotations = means.new_tensor([1.0, 0.0, 0.0, 0.0]).expand(b, n, 4)
+        gs = GaussianSet(means.reshape(b, n, 3), scales.reshape(b, n, 3), rotations, opacities.reshape(b, n),
+                         semantics.reshape(b, n, NUM_SEMANTIC_CLASSES), features.reshape(b, n, d_feat))
+        return gs, LiftOutput(depth_logits, semantic_logits, depth, stride)
+
+
+
+def _lift(img_from_ego: Tensor, depth: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """Cell centres at their depth, in the ego frame.
+
+    Args:
+        img_from_ego: ``(B, C, 4, 4)`` pixel-from-ego projections (``K`` padded @ ``cam_from_ego``: row 3
+            of the product gives the depth, so ``ego_from_img · (u z, v z, z, 1)`` is the ego point).
+        depth: ``(B, C, h * w)`` metres along the optical axis, cells row-major.
+        hw: ``(h, w)`` feature cells; stride: ``(sy, sx)`` pixels per cell.
+    Returns:
+        ``means`` ``(B, C, h * w, 3)`` float32 metres, ego frame, and ``per_pixel`` ``(B, C, 1)``: the
+        metres one pixel spans at unit depth (1 / focal length), for the cells' footprints.
+    """
+    with full_precision(depth):
+        ego_from_img = torch.linalg.inv(img_from_ego.float())                           # (B, C, 4, 4)
+        uv = cell_centres(hw[0], hw[1], stride, depth.device)                          # (M, 2)
+        z = depth.float()[..., None]                                                   # (B, C, M, 1)
+        homog = torch.cat([uv[None, None] * z, z, torch.ones_like(z)], dim=-1)         # (B, C, M, 4)
+        means = torch.einsum("bcij,bcmj->bcmi", ego_from_img, homog)[..., :3]
+        per_pixel = ego_from_img[..., :3, 0].norm(dim=-1, keepdim=True)                # (B, C, 1)
+        return means, per_pixel
