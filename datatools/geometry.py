@@ -18,7 +18,7 @@ import numpy as np
 __all__ = [
     "make_transform", "invert_transform", "transform_points", "transform_vectors",
     "quaternion_to_matrix", "matrix_to_quaternion", "yaw_to_quaternion", "quaternion_to_yaw",
-    "matrix_to_yaw", "yaw_to_matrix", "wrap_angle", "transform_from_pose",
+    "matrix_to_yaw", "yaw_to_matrix", "wrap_angle", "transform_from_pose", "project_pinhole",
 ]
 
 
@@ -126,3 +126,21 @@ def quaternion_to_yaw(q: np.ndarray | list[float]) -> float:
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles to ``[-pi, pi)``."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def project_pinhole(points_cam: np.ndarray, intrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of camera-frame points (x right, y down, z along the optical axis).
+
+    Args:
+        points_cam: ``(N, 3+)`` metres, camera frame.
+        intrinsic: ``(3, 3)`` pixel-from-camera matrix.
+    Returns:
+        ``uv`` ``(N, 2)`` float64 pixels (column, row; inf or NaN where the depth is 0) and ``depth``
+        ``(N,)`` float64, the camera-frame z in metres (negative behind the camera).
+    """
+    cam = np.asarray(points_cam, np.float64)[:, :3]
+    depth = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvw = cam @ np.asarray(intrinsic, np.float64).T
+        uv = uvw[:, :2] / uvw[:, 2:3]
+    return uv, depth

@@ -21,6 +21,7 @@ import numpy as np
 
 from datatools.boxes import Boxes3D
 from datatools.classes import OCC_EMPTY
+from datatools.geometry import project_pinhole, transform_points
 from datatools.grid import GridSpec
 from datatools.records import CAMERA_CHANNELS
 from datatools.viz.legend import grid as grid_layout
@@ -58,12 +59,7 @@ def project_points(points: np.ndarray, camera: CameraView) -> tuple[np.ndarray, 
         ``uv`` ``(N, 2)`` float64 pixels (NaN where ``depth < NEAR``) and ``depth`` ``(N,)`` float64,
         metres along the camera's optical axis.
     """
-    p = np.asarray(points, np.float64)[:, :3]
-    cam = p @ camera.cam_from_ego[:3, :3].T + camera.cam_from_ego[:3, 3]
-    depth = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = cam @ camera.intrinsic.T
-        uv = uvw[:, :2] / uvw[:, 2:3]
+    uv, depth = project_pinhole(transform_points(camera.cam_from_ego, np.asarray(points)[:, :3]), camera.intrinsic)
     uv[depth < NEAR] = np.nan
     return uv, depth
 
