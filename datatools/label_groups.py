@@ -4,7 +4,8 @@ A label store holds ``<scene>/<sample_token>/<file>`` for each group below (any 
 Each group is declared once, here, as a frozen dataclass whose fields are the arrays of its file,
 in the order they are written, each with its dtype and documented shape (symbols as in
 :mod:`shards.schema`: ``X, Y, Z`` the grid, ``F`` future occupancy steps, ``T`` future waypoints,
-``P`` history waypoints, ``N`` boxes, ``M`` polylines, ``K`` points per polyline). The label build
+``P`` history waypoints, ``N`` boxes (or, in ``depth.npz``, projected points), ``M`` polylines, ``K``
+points per polyline, ``C`` the cameras of ``datatools.records.CAMERA_CHANNELS``). The label build
 writes these classes' :meth:`arrays`, the shard writer packs each file into the shard member the
 group names (under the same array names), the shard reader and the picture tools read them back.
 """
@@ -19,7 +20,7 @@ import numpy as np
 from datatools.horizons import FUTURE_STEPS, HISTORY_STEPS
 
 __all__ = ["Dim", "LabelArray", "LabelGroup", "Occupancy", "FutureOccupancy", "EgoMotion", "Agents",
-           "MapElements", "LABEL_GROUPS", "LABEL_FILE_NAMES", "HORIZONS", "MAP_POINTS", "group_of_file"]
+           "MapElements", "CameraDepth", "LABEL_GROUPS", "LABEL_FILE_NAMES", "HORIZONS", "MAP_POINTS", "group_of_file"]
 
 Dim = Union[int, str]
 """One axis of a documented shape: a fixed length or a symbol."""
@@ -152,8 +153,26 @@ class MapElements(_Arrays):
     labels: np.ndarray = _array("int64", ("M",))
 
 
+@_group("depth.npz", "depth.npz")
+@dataclass(frozen=True)
+class CameraDepth(_Arrays):
+    """The keyframe's LIDAR_TOP returns projected into each camera image (``N`` points, ``C`` cameras).
+
+    ``points`` are ``[u, v, depth]``: ``u`` the column and ``v`` the row in pixels of the original
+    (stored) image, pixel centres at integers (the convention of ``img_from_ego``), ``depth`` the
+    camera-frame z in metres (>= 1). ``camera`` indexes ``datatools.records.CAMERA_CHANNELS``,
+    ``semantics`` is the point's occupancy id (0 ignore, 1..16, 255 class unknown: no lidarseg),
+    ``image_hw`` each camera's original ``(height, width)`` (0, 0 for a camera the sample lacks).
+    Points are sorted by camera, then depth."""
+
+    points: np.ndarray = _array("float32", ("N", 3))
+    camera: np.ndarray = _array("uint8", ("N",))
+    semantics: np.ndarray = _array("uint8", ("N",))
+    image_hw: np.ndarray = _array("int32", ("C", 2))
+
+
 LABEL_GROUPS: tuple[LabelGroup, ...] = tuple(c.GROUP for c in (Occupancy, FutureOccupancy, EgoMotion, Agents,
-                                                                 MapElements))
+                                                                 MapElements, CameraDepth))
 """Every label group, in the order the shard members are written."""
 
 LABEL_FILE_NAMES: tuple[str, ...] = tuple(g.file for g in LABEL_GROUPS)

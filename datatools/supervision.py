@@ -17,8 +17,10 @@ SUPERVISION_FLAGS: tuple[str, ...] = (
     "motion",               # agent future trajectories present
     "planning",             # ego future waypoints present (at least one valid)
     "map",                  # vector map polylines present
+    "camera_depth",         # keyframe LiDAR points projected into the cameras present
 )
-"""Flag names, in a fixed order (manifests and shards list them in this order)."""
+"""Flag names, in a fixed order (manifests and shards list them in this order). New flags are appended,
+so that a stored flag list is always a prefix of this one."""
 
 OCC_UNKNOWN = 255
 """Value in a ``semantics`` grid for a voxel known to be occupied whose class is unknown (samples

@@ -1,5 +1,5 @@
 """The label groups built beside occupancy: visibility masks, flow, future occupancy, ego trajectory,
-agents and the vector map, with a supervision flag (and a reason when False) for each.
+agents, the vector map and camera depth, with a supervision flag (and a reason when False) for each.
 
 The scene task (:mod:`labels.scene_task`) first builds the semantic occupancy of every keyframe of a
 scene, then opens one :class:`SceneExtras` for the scene and asks it for each built keyframe's
@@ -23,6 +23,8 @@ detection           the scene has no annotations (e.g. the test split)
 motion              no detection; last keyframe of the scene
 planning            last keyframe of the scene (no future waypoint)
 map                 no map expansion for the location; the expansion cannot be read
+camera_depth        the sample has no camera, or none of its image files exists (a missing
+                    image file leaves that camera out, reported); the LiDAR scan cannot be read
 ==================  ========================================================================
 """
 
@@ -40,11 +42,20 @@ from datatools.errors import DataError
 from datatools.geometry import transform_points
 from datatools.grid import GridSpec
 from datatools.horizons import FUTURE_STEPS
-from datatools.label_groups import LABEL_GROUPS, Agents, EgoMotion, FutureOccupancy, MapElements, Occupancy
+from datatools.label_groups import (
+    LABEL_GROUPS,
+    Agents,
+    CameraDepth,
+    EgoMotion,
+    FutureOccupancy,
+    MapElements,
+    Occupancy,
+)
 from datatools.nuscenes_source import NuScenesSource
 from datatools.records import Keyframe
 from datatools.supervision import SUPERVISION_FLAGS
 from labels.agents import agent_labels
+from labels.camera_depth import camera_depth, point_semantics
 from labels.flow import FlowConfig, box_motion, occupancy_flow
 from labels.future import future_labels
 from labels.heights import SceneHeights
@@ -107,6 +118,7 @@ class ExtrasTiming:
     trajectory: float = 0.0
     agents: float = 0.0
     map: float = 0.0
+    camera_depth: float = 0.0
 
     def to_dict(self) -> dict:
         return {k: round(v, 4) for k, v in asdict(self).items()}
@@ -120,7 +132,7 @@ class KeyframeExtras:
         label_arrays: arrays added to ``labels.npz`` after ``semantics`` (``mask_lidar``,
             ``mask_camera``, ``flow``; only those built), in write order.
         files: file stem -> arrays of another ``.npz`` in the sample folder (``future``,
-            ``trajectory``, ``agents``, ``map``; only those built).
+            ``trajectory``, ``agents``, ``map``, ``depth``; only those built).
         flags: every flag of :data:`EXTRA_FLAGS` -> present.
         reasons: flag -> why it is False (every False flag has one).
         problems: bad input met on the way (each names the file and the sample).
@@ -247,7 +259,8 @@ class SceneExtras:
         out = _Outcome()
         groups = {"mask_lidar": self._add_mask_lidar, "mask_camera": self._add_mask_camera,
                   "flow": self._add_flow, "future": self._add_future, "trajectory": self._add_trajectory,
-                  "agents": self._add_agents, "map": self._add_map}  # in ExtrasTiming's names
+                  "agents": self._add_agents, "map": self._add_map,
+                  "camera_depth": self._add_camera_depth}  # in ExtrasTiming's names
         times: dict = {}
         for name, add in groups.items():
             t = time.perf_counter()
@@ -348,6 +361,40 @@ class SceneExtras:
             elements = vector_map(self.map, kf.global_from_ego, self.config.vector_map)
             out.files[MapElements.GROUP.stem] = elements.arrays()
             out.decide("map", True)
+
+    def _add_camera_depth(self, index: int, out: _Outcome) -> None:
+        """The ``depth`` file: the keyframe scan's points in each camera image, ``(N, 3)`` float32
+        ``[u px, v px, depth m]`` with camera index and occupancy id (:func:`labels.camera_depth.camera_depth`).
+
+        The projection uses the poses as recorded (the devkit's chain), not the height-corrected
+        ones: both sensors' poses would move by nearly the same height, and the label is in pixels."""
+        kf = self.keyframes[index]
+        if not kf.cameras:
+            out.decide("camera_depth", False, "the sample has no camera")
+            return
+        recorded = self.src.keyframe(kf.token)
+        cameras = {}
+        for channel, cam in recorded.cameras.items():
+            if cam.image_path.is_file():
+                cameras[channel] = cam
+            else:
+                out.problems.append(Problem("missing_image", f"{channel} image is missing: no depth points for it",
+                                            str(cam.image_path), kf.token, "degraded"))
+        if not cameras:
+            out.decide("camera_depth", False, "none of the sample's camera image files exists")
+            return
+        try:
+            points = self.src.load_points(recorded.lidar, "lidar")[:, :3]
+        except DataError as err:  # the scan's own problem is reported by mask_lidar and the aggregation
+            out.decide("camera_depth", False, f"LiDAR scan unreadable: {err.message}")
+            return
+        try:
+            seg = self.src.lidarseg(recorded, len(points))
+        except DataError:  # reported by the aggregation; its points are "class unknown" there too
+            seg = None
+        depth = camera_depth(points, point_semantics(seg, len(points)), recorded.lidar, cameras)
+        out.files[CameraDepth.GROUP.stem] = depth.arrays()
+        out.decide("camera_depth", True)
 
     def _mask_lidar(self, kf: Keyframe) -> np.ndarray:
         """``mask_lidar`` of a keyframe, ``grid.shape`` uint8 in its ego frame: 1 where its own scan's

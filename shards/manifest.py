@@ -206,7 +206,7 @@ class ShardManifest:
             if doc.get("format") != _FORMAT:
                 raise DataError(f"not a shard manifest (format {doc.get('format')!r})", path, kind="bad_manifest")
             flags = list(doc["supervision_flags"])
-            if flags != list(SUPERVISION_FLAGS):
+            if not flags or flags != list(SUPERVISION_FLAGS[:len(flags)]):  # older manifests: a prefix
                 raise DataError(f"manifest lists flags {flags}, this code knows {list(SUPERVISION_FLAGS)}", path,
                                 kind="bad_manifest")
             lab = doc["labels"]
@@ -216,7 +216,7 @@ class ShardManifest:
                 source=SourceInfo(str(doc["source"]["dataroot"]), str(doc["source"]["version"])),
                 labels=None if lab is None else LabelInfo(str(lab["path"]), lab["code_version"],
                                                           lab.get("parameters")),
-                splits=tuple(_split_from_dict(name, s) for name, s in doc["splits"].items()),
+                splits=tuple(_split_from_dict(name, s, len(flags)) for name, s in doc["splits"].items()),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"malformed shard manifest: {type(exc).__name__}: {exc}", path,
@@ -302,8 +302,8 @@ def _split_to_dict(s: SplitEntry) -> dict:
     }
 
 
-def _split_from_dict(name: str, d: dict) -> SplitEntry:
-    return SplitEntry(name, int(d["num_scenes"]), tuple(shard_entry_from_dict(sh) for sh in d["shards"]),
+def _split_from_dict(name: str, d: dict, num_flags: int) -> SplitEntry:
+    return SplitEntry(name, int(d["num_scenes"]), tuple(shard_entry_from_dict(sh, num_flags) for sh in d["shards"]),
                       tuple(Problem(**p) for p in d.get("problems", [])))
 
 
@@ -318,14 +318,18 @@ def shard_entry_to_dict(sh: ShardEntry) -> dict:
     }
 
 
-def shard_entry_from_dict(d: dict) -> ShardEntry:
-    """Parse :func:`shard_entry_to_dict` output; ValueError / KeyError / TypeError when malformed."""
+def shard_entry_from_dict(d: dict, num_flags: int = len(SUPERVISION_FLAGS)) -> ShardEntry:
+    """Parse :func:`shard_entry_to_dict` output; ValueError / KeyError / TypeError when malformed.
+
+    ``num_flags``: the flags the manifest records (the first ``num_flags`` of SUPERVISION_FLAGS: an
+    older manifest records fewer); the flags it lacks are False."""
+    pad = (False,) * (len(SUPERVISION_FLAGS) - num_flags)
+    for s in d["samples"]:
+        if len(s["supervision"]) != num_flags:
+            raise ValueError(f"sample {s['token']} lists {len(s['supervision'])} flags, expected {num_flags}")
     samples = tuple(SampleEntry(str(s["token"]), str(s["scene"]), int(s["sample_index"]), int(s["timestamp"]),
                                 int(s["position"]), int(s["offset"]), int(s["bytes"]), tuple(s["cameras"]),
-                                tuple(bool(v) for v in s["supervision"])) for s in d["samples"])
-    for s in samples:
-        if len(s.supervision) != len(SUPERVISION_FLAGS):
-            raise ValueError(f"sample {s.token} lists {len(s.supervision)} flags, expected {len(SUPERVISION_FLAGS)}")
+                                tuple(bool(v) for v in s["supervision"]) + pad) for s in d["samples"])
     return ShardEntry(str(d["name"]), str(d["sha256"]), int(d["bytes"]), tuple(d["scenes"]), samples)
 
 

@@ -38,6 +38,7 @@ from shards.schema import (
     SUPPORTED_SCHEMA_VERSIONS,
     canonical_json,
     check_array,
+    flags_of_version,
     member_spec,
 )
 
@@ -122,7 +123,8 @@ def _sample_meta(meta: dict, url: str, fail: _Fail) -> tuple[SampleMeta, tuple[b
     members ``meta.json`` lists (name -> ``{"bytes", "crc32"}``)."""
     try:
         listed: dict = meta["members"]
-        flags = tuple(bool(meta["supervision"][f]) for f in SUPERVISION_FLAGS)
+        recorded = flags_of_version(int(meta["schema_version"]))  # a version-1 sample lacks the newer flags
+        flags = tuple(bool(meta["supervision"][f]) if f in recorded else False for f in SUPERVISION_FLAGS)
         info = SampleMeta(str(meta["sample_token"]), str(meta["scene"]), str(meta["scene_token"]),
                           str(meta["location"]), int(meta["sample_index"]), int(meta["scene_num_samples"]),
                           int(meta["timestamp"]), str(meta["prev"]), str(meta["next"]), tuple(meta["cameras"]),
@@ -142,6 +144,10 @@ def _check_members(raw: dict, listed: dict, version: int, fail: _Fail, check_crc
     for name in sorted(present - set(listed)):
         raise fail(f"member {name} is not listed in meta.json" if name in _KNOWN else
                    f"member {name} is not part of schema {version}")
+    for name in sorted(present):
+        spec = member_spec(name)
+        if spec is not None and spec.since > version:
+            raise fail(f"member {name} is not part of schema {version} (it came with schema {spec.since})")
     for name in sorted(present):
         blob = bytes(raw[name])
         want = listed[name]

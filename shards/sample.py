@@ -15,12 +15,12 @@ from typing import Optional, Union
 
 import numpy as np
 
-from datatools.label_groups import Agents, EgoMotion, FutureOccupancy, MapElements, Occupancy
+from datatools.label_groups import Agents, CameraDepth, EgoMotion, FutureOccupancy, MapElements, Occupancy
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 
 __all__ = ["SampleMeta", "SupervisionFlags", "Calibration", "Occupancy", "FutureOccupancy", "EgoMotion", "Agents",
-           "MapElements", "ShardSample", "GROUP_TYPES"]
+           "MapElements", "CameraDepth", "ShardSample", "GROUP_TYPES"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,7 @@ class SupervisionFlags:
     motion: bool
     planning: bool
     map: bool
+    camera_depth: bool
 
     @classmethod
     def from_tuple(cls, values: tuple[bool, ...]) -> SupervisionFlags:
@@ -99,11 +100,11 @@ class Calibration:
 
 
 GROUP_TYPES: dict[str, type] = {"calib.npz": Calibration, **{
-    cls.GROUP.member: cls for cls in (Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements)}}
+    cls.GROUP.member: cls for cls in (Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements, CameraDepth)}}
 """The dataclass of each ``.npz`` member (field names = array names)."""
 
 
-LabelGroupArrays = Union[Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements]
+LabelGroupArrays = Union[Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements, CameraDepth]
 """One label group's arrays (a :mod:`datatools.label_groups` dataclass)."""
 
 
@@ -116,7 +117,7 @@ class ShardSample:
         supervision: which labels exist (the trainer applies exactly these losses).
         calib: calibration and poses.
         jpeg: the six original JPEGs in CAMERA_CHANNELS order, None for an absent camera.
-        occupancy, future, ego, agents, map: label groups, None when the sample has none.
+        occupancy, future, ego, agents, map, depth: label groups, None when the sample has none.
         images: ``(C, H, W, 3)`` uint8 RGB after :func:`shards.reader.decode_images` (zeros for an
             absent camera), else None; ``calib.intrinsics`` / ``image_size`` then describe these pixels.
     """
@@ -130,6 +131,7 @@ class ShardSample:
     ego: Optional[EgoMotion] = None
     agents: Optional[Agents] = None
     map: Optional[MapElements] = None
+    depth: Optional[CameraDepth] = None
     images: Optional[np.ndarray] = None
 
     @classmethod
@@ -160,5 +162,5 @@ def group_field_names(cls: type) -> tuple[str, ...]:
 
 
 _GROUP_FIELDS: dict[type, str] = {Occupancy: "occupancy", FutureOccupancy: "future", EgoMotion: "ego",
-                                  Agents: "agents", MapElements: "map"}
+                                  Agents: "agents", MapElements: "map", CameraDepth: "depth"}
 """The ShardSample field of each label group class, in shard member order."""

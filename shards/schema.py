@@ -10,9 +10,13 @@ their extension (webdataset ends the key at the first dot). Array shapes use sym
 - ``C``: the six cameras, in :data:`datatools.records.CAMERA_CHANNELS` order;
 - ``X, Y, Z``: the grid's shape (the manifest's ``grid``, e.g. ``200 x 200 x 16``);
 - ``F``: future occupancy steps; ``T``: ego / agent future waypoints; ``P``: ego history steps;
-- ``N``: boxes; ``M``: map polylines; ``K``: points per polyline.
+- ``N``: boxes (``agents.npz``) or projected LiDAR points (``depth.npz``); ``M``: map polylines;
+  ``K``: points per polyline.
 
-A symbol takes one value within a sample; ``C``, ``X``, ``Y``, ``Z`` are fixed by the schema and grid.
+A symbol takes one value within a member; ``C``, ``X``, ``Y``, ``Z`` are fixed by the schema and grid.
+
+Versions: 1 is the layout without ``depth.npz`` and without the ``camera_depth`` flag; 2 adds both
+(each spec's ``since``). A reader of version 2 reads version-1 samples, their missing flags False.
 """
 
 from __future__ import annotations
@@ -25,20 +29,29 @@ from typing import Optional, Union
 import numpy as np
 
 from datatools.grid import GridSpec
-from datatools.label_groups import Agents, EgoMotion, FutureOccupancy, LabelGroup, MapElements, Occupancy
+from datatools.label_groups import (
+    Agents,
+    CameraDepth,
+    EgoMotion,
+    FutureOccupancy,
+    LabelGroup,
+    MapElements,
+    Occupancy,
+)
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
 
 __all__ = [
     "SCHEMA_VERSION", "SUPPORTED_SCHEMA_VERSIONS", "ArraySpec", "MemberSpec", "MetaKeySpec", "FlagSpec",
     "MEMBERS", "META_KEYS", "FLAG_REQUIREMENTS", "CAMERA_MEMBERS", "member_spec", "camera_member",
-    "check_array", "check_header", "canonical_json", "schema_markdown", "Dim",
+    "check_array", "check_header", "canonical_json", "schema_markdown", "Dim", "flags_of_version",
 ]
 
-SCHEMA_VERSION = 1
-"""Version of the sample layout below. Bump it on any change a reader could notice."""
+SCHEMA_VERSION = 2
+"""Version of the sample layout below. Bump it on any change a reader could notice (and give what
+it adds a ``since`` of the new version)."""
 
-SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (1,)
+SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (1, 2)
 """Versions this code reads; readers refuse every other one."""
 
 Dim = Union[int, str]
@@ -77,6 +90,7 @@ class MemberSpec:
         source: where it comes from (the dataroot or a label-store file name).
         meaning: what it holds.
         arrays: the arrays of an ``npz`` member, in the order they are stored.
+        since: the first schema version with this member.
     """
 
     name: str
@@ -85,6 +99,7 @@ class MemberSpec:
     source: str
     meaning: str
     arrays: tuple[ArraySpec, ...] = ()
+    since: int = 1
 
     @property
     def stem(self) -> str:
@@ -109,11 +124,13 @@ class MetaKeySpec:
 
 @dataclass(frozen=True)
 class FlagSpec:
-    """What a supervision flag needs: ``(member, array)`` pairs that must be present when it is True."""
+    """What a supervision flag needs: ``(member, array)`` pairs that must be present when it is True,
+    and the first schema version whose ``meta.json`` records it (older samples lack it: False)."""
 
     flag: str
     needs: tuple[tuple[str, str], ...]
     meaning: str
+    since: int = 1
 
 
 def camera_member(channel: str) -> str:
@@ -127,14 +144,15 @@ CAMERA_MEMBERS: tuple[str, ...] = tuple(camera_member(c) for c in CAMERA_CHANNEL
 _GRID = ("X", "Y", "Z")
 
 
-def _label_member(group: LabelGroup, meaning: str, docs: dict[str, tuple[str, str]]) -> MemberSpec:
+def _label_member(group: LabelGroup, meaning: str, docs: dict[str, tuple[str, str]], since: int = 1) -> MemberSpec:
     """The member of a label group: names, dtypes, shapes and file from the label-store contract
-    (:mod:`datatools.label_groups`), ``docs`` adds each array's ``(frame, meaning)``."""
+    (:mod:`datatools.label_groups`), ``docs`` adds each array's ``(frame, meaning)``; ``since``: the
+    first schema version with it."""
     if tuple(docs) != group.names:
         raise ImportError(f"shards.schema documents {tuple(docs)} for {group.member}, the label store has "
                           f"{group.names}")
     return MemberSpec(group.member, "npz", False, group.file, meaning, tuple(
-        ArraySpec(a.name, a.dtype, a.shape, *docs[a.name], a.required) for a in group.arrays))
+        ArraySpec(a.name, a.dtype, a.shape, *docs[a.name], a.required) for a in group.arrays), since)
 
 _CALIB = MemberSpec("calib.npz", "npz", True, "dataroot tables", "calibration and poses", (
     ArraySpec("intrinsics", "float64", ("C", 3, 3), "pixels, of the stored JPEG",
@@ -198,13 +216,22 @@ _MAP = _label_member(MapElements.GROUP, "vector map elements, keyframe ego frame
     "labels": ("index into MAP_CLASSES", "divider, ped_crossing, boundary"),
 })
 
+_DEPTH = _label_member(CameraDepth.GROUP, "keyframe LiDAR points projected into the cameras", {
+    "points": ("[u px, v px, depth m], original image",
+               "column, row (pixel centres at integers) and camera-frame depth (>= 1 m); sorted by camera, "
+               "then depth"),
+    "camera": ("index into CAMERA_CHANNELS", "the camera the point projects into"),
+    "semantics": ("occupancy id", "0 noise/ignore, 1..16 classes (lidarseg), 255 class unknown (no lidarseg)"),
+    "image_hw": ("pixels", "(height, width) of each original image; 0 when the camera is absent"),
+}, since=2)
+
 _META = MemberSpec("meta.json", "json", True, "dataroot tables", "identifiers, flags and member checksums")
 
 MEMBERS: tuple[MemberSpec, ...] = (
     _META, _CALIB,
     *(MemberSpec(m, "jpeg", False, "dataroot samples/", f"{c} image, the original JPEG bytes")
       for m, c in zip(CAMERA_MEMBERS, CAMERA_CHANNELS)),
-    _OCC, _FUTURE, _EGO, _AGENTS, _MAP,
+    _OCC, _FUTURE, _EGO, _AGENTS, _MAP, _DEPTH,
 )
 """Every member a sample can hold, in the order they are written."""
 
@@ -242,6 +269,7 @@ FLAG_REQUIREMENTS: tuple[FlagSpec, ...] = (
     FlagSpec("motion", (("agents.npz", "future"),), "agent future trajectories"),
     FlagSpec("planning", (("ego.npz", "ego_future"),), "at least one valid ego future waypoint"),
     FlagSpec("map", (("map.npz", "polylines"),), "vector map elements"),
+    FlagSpec("camera_depth", (("depth.npz", "points"),), "LiDAR depth and class at camera pixels", since=2),
 )
 """For each supervision flag (in SUPERVISION_FLAGS order), the arrays it needs."""
 
@@ -249,6 +277,19 @@ if tuple(f.flag for f in FLAG_REQUIREMENTS) != SUPERVISION_FLAGS:
     raise ImportError("shards.schema.FLAG_REQUIREMENTS does not follow datatools.supervision.SUPERVISION_FLAGS")
 
 _BY_NAME = {m.name: m for m in MEMBERS}
+for _m in MEMBERS:  # a flag's members exist in every version that records the flag
+    if _m.since > SCHEMA_VERSION:
+        raise ImportError(f"shards.schema: member {_m.name} is newer than SCHEMA_VERSION {SCHEMA_VERSION}")
+if [f.since for f in FLAG_REQUIREMENTS] != sorted(f.since for f in FLAG_REQUIREMENTS):
+    raise ImportError("shards.schema: flags must be appended in version order (a version's flags are a prefix)")
+for _f in FLAG_REQUIREMENTS:
+    if any(_BY_NAME[m].since > _f.since for m, _ in _f.needs) or _f.since > SCHEMA_VERSION:
+        raise ImportError(f"shards.schema: flag {_f.flag} is older than a member it needs, or newer than the schema")
+
+
+def flags_of_version(version: int) -> tuple[str, ...]:
+    """The supervision flags a sample of schema ``version`` records (a prefix of SUPERVISION_FLAGS)."""
+    return tuple(f.flag for f in FLAG_REQUIREMENTS if f.since <= version)
 
 
 def member_spec(name: str) -> Optional[MemberSpec]:
@@ -317,6 +358,7 @@ def schema_markdown() -> str:
              "| member | dtype | shape | frame / units | meaning |", "|---|---|---|---|---|"]
     for m in MEMBERS:
         when = "always" if m.always else f"when present ({m.source})"
+        when += f"; since schema {m.since}" if m.since > 1 else ""
         lines.append(f"| **`{m.name}`** | {m.kind} | | | {m.meaning}; {when} |")
         for a in m.arrays:
             opt = "" if a.required else " (optional)"
@@ -326,6 +368,6 @@ def schema_markdown() -> str:
     lines += [f"| `{k.name}` | {k.type} | {k.meaning} |" for k in META_KEYS]
     lines += ["", "Supervision flags (`meta.json` `supervision`) and the arrays each needs:", "",
               "| flag | needs | meaning |", "|---|---|---|"]
-    lines += [f"| `{f.flag}` | {', '.join(f'`{m}`/`{a}`' for m, a in f.needs)} | {f.meaning} |"
-              for f in FLAG_REQUIREMENTS]
+    lines += [f"| `{f.flag}` | {', '.join(f'`{m}`/`{a}`' for m, a in f.needs)} | {f.meaning}"
+              f"{f'; since schema {f.since}' if f.since > 1 else ''} |" for f in FLAG_REQUIREMENTS]
     return "\n".join(lines) + "\n"

@@ -205,27 +205,28 @@ def _sha256(path: Path) -> str:
 def _check_manifest(folder: Path, manifest: ShardManifest) -> list[VerifyProblem]:
     problems = []
     doc = json.loads((folder / MANIFEST_JSON).read_text())
+    recorded_flags = list(doc["supervision_flags"])  # an older manifest records a prefix of SUPERVISION_FLAGS
     for split in manifest.splits:
         recorded = doc["splits"][split.name]
         if recorded.get("num_samples") != split.num_samples:
             problems.append(VerifyProblem(MANIFEST_JSON, None, f"split {split.name} records "
                                           f"{recorded.get('num_samples')} samples, its shards list {split.num_samples}"))
-        if recorded.get("supervision_counts") != dict(zip(SUPERVISION_FLAGS, split.supervision_counts)):
+        if recorded.get("supervision_counts") != dict(zip(recorded_flags, split.supervision_counts)):
             problems.append(VerifyProblem(MANIFEST_JSON, None, f"split {split.name}: supervision counts disagree "
                                                                "with its samples"))
         for sh, rec in zip(split.shards, recorded["shards"]):
             if rec.get("num_samples") != len(sh.samples) or \
-                    rec.get("supervision_counts") != dict(zip(SUPERVISION_FLAGS, sh.supervision_counts)):
+                    rec.get("supervision_counts") != dict(zip(recorded_flags, sh.supervision_counts)):
                 problems.append(VerifyProblem(sh.name, None, "recorded counts disagree with its samples"))
     listed = {sh.name for sh in manifest.shards}
     for path in sorted(folder.glob("*.tar")):
         if path.name not in listed:
             problems.append(VerifyProblem(path.name, None, "shard file is not in the manifest"))
-    problems.extend(_check_parquet(folder, manifest))
+    problems.extend(_check_parquet(folder, manifest, recorded_flags))
     return problems
 
 
-def _check_parquet(folder: Path, manifest: ShardManifest) -> list[VerifyProblem]:
+def _check_parquet(folder: Path, manifest: ShardManifest, recorded_flags: list[str]) -> list[VerifyProblem]:
     path = folder / MANIFEST_PARQUET
     if not path.is_file():
         return [VerifyProblem(MANIFEST_PARQUET, None, "missing")]
@@ -235,6 +236,8 @@ def _check_parquet(folder: Path, manifest: ShardManifest) -> list[VerifyProblem]
         table = pq.read_table(path).to_pydict()
     except Exception as exc:  # pyarrow raises several unrelated types for a damaged file
         return [VerifyProblem(MANIFEST_PARQUET, None, f"cannot be read: {exc}")]
-    if table != manifest.parquet_table().to_pydict():
+    unrecorded = {f"supervision_{f}" for f in SUPERVISION_FLAGS if f not in recorded_flags}
+    expected = {k: v for k, v in manifest.parquet_table().to_pydict().items() if k not in unrecorded}
+    if table != expected:
         return [VerifyProblem(MANIFEST_PARQUET, None, "disagrees with manifest.json")]
     return []

@@ -16,7 +16,7 @@ from datatools.classes import OCC_EMPTY
 from datatools.grid import GridSpec
 from datatools.supervision import SUPERVISION_FLAGS
 
-ALL_GROUPS = ("labels", "future", "trajectory", "agents", "map")
+ALL_GROUPS = ("labels", "future", "trajectory", "agents", "map", "depth")
 
 
 def label_arrays(token: str, grid: GridSpec, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
@@ -30,7 +30,7 @@ def label_arrays(token: str, grid: GridSpec, seed: int = 0) -> dict[str, dict[st
         sem[x:x + 3, y:y + 3, 1:4] = rng.integers(1, OCC_EMPTY)
     flow = np.zeros((*shape, 3), np.float16)
     flow[sem == 4] = np.float16(0.75)
-    n, m, f = 5, 3, 6
+    n, m, f, p = 5, 3, 6, 40
     return {
         "labels": {"semantics": sem, "mask_lidar": (sem != OCC_EMPTY).astype(np.uint8),
                    "mask_camera": (sem == 11).astype(np.uint8), "flow": flow},
@@ -56,6 +56,10 @@ def label_arrays(token: str, grid: GridSpec, seed: int = 0) -> dict[str, dict[st
                    "future_valid": rng.integers(0, 2, (n, 6)).astype(np.uint8)},
         "map": {"polylines": rng.normal(size=(m, 20, 2)).astype(np.float32),
                 "labels": np.array([0, 1, 2], np.int64)},
+        "depth": {"points": np.column_stack([rng.uniform(0, 1600, p), rng.uniform(0, 900, p),
+                                             np.sort(rng.uniform(1, 60, p))]).astype(np.float32),
+                  "camera": np.zeros(p, np.uint8), "semantics": rng.integers(0, 17, p).astype(np.uint8),
+                  "image_hw": np.tile(np.array([900, 1600], np.int32), (6, 1))},
     }
 
 
@@ -69,7 +73,7 @@ def write_label_store(root: Path, samples: list[tuple[str, str]], grid: GridSpec
         root: the store folder.
         samples: the samples, in scene and time order.
         grid: the store's grid.
-        groups: token -> file stems to write (default: all five); ``()`` writes no file.
+        groups: token -> file stems to write (default: all of ``ALL_GROUPS``); ``()`` writes no file.
         flags: token -> flag overrides (default: a flag is True when its group was written).
         unlisted: tokens whose files are written but which the manifest does not list.
     Returns:
@@ -91,7 +95,7 @@ def write_label_store(root: Path, samples: list[tuple[str, str]], grid: GridSpec
         f = {"occupancy": "labels" in has, "occupancy_semantics": "labels" in has, "mask_lidar": "labels" in has,
              "mask_camera": "labels" in has, "flow": "labels" in has, "future_occupancy": "future" in has,
              "detection": "agents" in has, "motion": "agents" in has, "planning": "trajectory" in has,
-             "map": "map" in has}
+             "map": "map" in has, "camera_depth": "depth" in has}
         f.update(flags.get(token, {}))
         if token not in unlisted:
             entries.append({"token": token, "scene": scene, "index": index, "timestamp": 0,

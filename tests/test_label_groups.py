@@ -19,6 +19,7 @@ from datatools.label_groups import (
     LABEL_FILE_NAMES,
     LABEL_GROUPS,
     Agents,
+    CameraDepth,
     EgoMotion,
     FutureOccupancy,
     MapElements,
@@ -31,7 +32,7 @@ from shards.sample import GROUP_TYPES, ShardSample
 from shards.schema import MEMBERS, check_array, member_spec
 
 GRID = GridSpec((-10.0, -10.0, -2.0), (10.0, 10.0, 2.0), (1.0, 1.0, 1.0))
-GROUP_CLASSES = (Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements)
+GROUP_CLASSES = (Occupancy, FutureOccupancy, EgoMotion, Agents, MapElements, CameraDepth)
 
 
 def _conforms(group, arrays: dict) -> None:
@@ -52,7 +53,7 @@ def test_contract_is_the_shard_schema():
         assert [(a.name, a.dtype, a.shape, a.required) for a in member.arrays] == \
                [(a.name, a.dtype, a.shape, a.required) for a in group.arrays], group.file
     assert LABEL_FILES == tuple((g.member, g.file) for g in LABEL_GROUPS)
-    assert LABEL_FILE_NAMES == ("labels.npz", "future.npz", "trajectory.npz", "agents.npz", "map.npz")
+    assert LABEL_FILE_NAMES == ("labels.npz", "future.npz", "trajectory.npz", "agents.npz", "map.npz", "depth.npz")
     assert all(group_of_file(g.file) is g for g in LABEL_GROUPS) and group_of_file("occ.npz") is None
     for cls in GROUP_CLASSES:
         assert GROUP_TYPES[cls.GROUP.member] is cls
@@ -80,7 +81,8 @@ def test_a_shard_sample_lists_the_groups_it_has_in_member_order():
     arrays = label_arrays("0123456789abcdef" * 2, GRID)
     groups = {cls: cls(**arrays[cls.GROUP.stem]) for cls in GROUP_CLASSES}
     whole = ShardSample(None, None, None, (), occupancy=groups[Occupancy], future=groups[FutureOccupancy],
-                        ego=groups[EgoMotion], agents=groups[Agents], map=groups[MapElements])
+                        ego=groups[EgoMotion], agents=groups[Agents], map=groups[MapElements],
+                        depth=groups[CameraDepth])
     assert [g.GROUP for g in whole.label_groups()] == list(LABEL_GROUPS)
     part = ShardSample(None, None, None, (), map=groups[MapElements], occupancy=groups[Occupancy])
     assert [g.GROUP.member for g in part.label_groups()] == ["occ.npz", "map.npz"]

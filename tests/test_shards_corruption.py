@@ -167,3 +167,48 @@ def test_a_label_manifest_without_a_grid_is_refused_by_name(tmp_path) -> None:
     with pytest.raises(DataError, match="no grid") as err:
         open_label_store(tmp_path)
     assert err.value.path == str(path)
+
+
+def _as_version_1(members: dict, keep_depth: bool = False) -> dict:
+    """The sample as schema 1 wrote it: no depth.npz member, no camera_depth flag."""
+    meta = json.loads(members["meta.json"])
+    meta.pop("meta_crc32")
+    meta["schema_version"] = 1
+    meta["supervision"].pop("camera_depth")
+    if not keep_depth:
+        meta["members"].pop("depth.npz")
+    meta["meta_crc32"] = f"{zlib.crc32(canonical_json(meta)):08x}"
+    return {**{k: v for k, v in members.items() if keep_depth or k != "depth.npz"}, "meta.json": canonical_json(meta)}
+
+
+def test_version_1_samples_and_manifests_are_still_read(shards):
+    from shards.reader import decode_sample
+    from shards.schema import SCHEMA_VERSION
+
+    assert SCHEMA_VERSION == 2
+    with tarfile.open(shards / SHARD) as tar:
+        members = {i.name.partition(".")[2]: tar.extractfile(i).read() for i in tar.getmembers()}
+    assert "depth.npz" in members
+    new = decode_sample({"__key__": TOKEN, "__url__": SHARD, **members})
+    assert new.supervision.camera_depth and new.depth is not None
+    old = decode_sample({"__key__": TOKEN, "__url__": SHARD, **_as_version_1(members)})
+    assert old.meta.schema_version == 1 and not old.supervision.camera_depth and old.depth is None
+    assert old.occupancy.semantics.tobytes() == new.occupancy.semantics.tobytes() and old.supervision.map == new.supervision.map
+    with pytest.raises(DataError, match="depth.npz is not part of schema 1"):
+        decode_sample({"__key__": TOKEN, "__url__": SHARD, **_as_version_1(members, keep_depth=True)})
+
+    doc = json.loads((shards / "manifest.json").read_text())
+    doc["schema_version"] = 1
+    doc["supervision_flags"].remove("camera_depth")
+    for split in doc["splits"].values():
+        split["supervision_counts"].pop("camera_depth")
+        for sh in split["shards"]:
+            sh["supervision_counts"].pop("camera_depth")
+            for s in sh["samples"]:
+                s["supervision"] = s["supervision"][:-1]
+    manifest = ShardManifest.from_dict(doc)
+    assert manifest.schema_version == 1
+    assert manifest.shards[0].samples[0].supervision == old.supervision.as_tuple()
+    doc["supervision_flags"] = doc["supervision_flags"][1:]  # not a prefix: refused
+    with pytest.raises(DataError, match="manifest lists flags"):
+        ShardManifest.from_dict(doc)

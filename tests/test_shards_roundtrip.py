@@ -32,8 +32,9 @@ TOKEN = "e93e98b63d3b40209056d129dc53ceee"
 SCENE = "scene-0001"
 VERSION = "v1.0-mini"
 STEM_TO_MEMBER = {"labels": "occ.npz", "future": "future.npz", "trajectory": "ego.npz", "agents": "agents.npz",
-                  "map": "map.npz"}
-GROUP_ATTR = {"labels": "occupancy", "future": "future", "trajectory": "ego", "agents": "agents", "map": "map"}
+                  "map": "map.npz", "depth": "depth.npz"}
+GROUP_ATTR = {"labels": "occupancy", "future": "future", "trajectory": "ego", "agents": "agents", "map": "map",
+              "depth": "depth"}
 
 
 def _shard(dataroot: Path, labels: Path | None, out: Path, **kw) -> object:
