@@ -16,6 +16,7 @@ from datatools.supervision import SUPERVISION_FLAGS
 from model.data.loader import StreamConfig, build_loader, resolve_data_source, slot_shards
 from model.data.packed import choose_reduce
 from shards.reader import open_shards
+from shards.schema import SCHEMA_VERSION
 
 
 @pytest.fixture(scope="session")
@@ -121,7 +122,7 @@ def test_data_source_from_pattern_and_manifest(shard_dir):
     a = resolve_data_source(shards=pattern)
     b = resolve_data_source(manifest=str(shard_dir / "manifest.json"))
     assert list(a.urls) == urls == list(b.urls)
-    assert a.grid == train_data.GRID == b.grid and a.schema_version == b.schema_version == 1
+    assert a.grid == train_data.GRID == b.grid and a.schema_version == b.schema_version == SCHEMA_VERSION
     with pytest.raises(DataError, match="does not exist"):
         resolve_data_source(shards=str(shard_dir / "nope-{0..1}.tar"))
     with pytest.raises(DataError, match="exactly one"):

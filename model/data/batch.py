@@ -27,13 +27,20 @@ Fields (dtype, shape):
   ``ego_history`` float32 ``(B, 4, 3)``; ``ego_history_mask`` bool ``(B, 4)``; ``ego_velocity`` float32
   ``(B, 2)`` m/s, ego frame (0 where unknown).
 - ``command`` int64 ``(B,)``: 0 right, 1 left, 2 straight.
+- ``depth_points`` float32 ``(B, Pmax, 3)`` ``[u, v, depth]``: the keyframe's LiDAR returns in the
+  batch's images (``u`` column, ``v`` row, pixels after the same resize / crop / flip as the images,
+  so ``img_from_ego @ [x, y, z, 1]`` of the return gives ``(u·d, v·d, d)``), ``depth`` metres along
+  the camera's optical axis; ``depth_camera`` int64 ``(B, Pmax)``: camera index (``CAMERA_CHANNELS``),
+  -1 for padding and for points the augmentation moved out of the image; ``depth_semantics`` int64
+  ``(B, Pmax)``: occupancy id of the point (0 ignore, 1..16, 255 class unknown; 0 for padding).
+  A point is valid where ``depth_camera >= 0``; ``supervision.camera_depth`` says which samples have it.
 - ``supervision``: :class:`Supervision`, one bool ``(B,)`` per flag of
   ``datatools.supervision.SUPERVISION_FLAGS``.
 - ``tokens``, ``scenes``: ``list[str]`` sample tokens and scene names; ``prev_tokens``: ``list[str]``
   each sample's previous keyframe in its scene ('' at a scene start): a temporal state continues
   only into the sample whose ``prev_tokens`` entry is the token it was made from.
 
-``Nmax`` and ``Mmax`` are at least 1 even when nobody has boxes or map elements.
+``Nmax``, ``Mmax`` and ``Pmax`` are at least 1 even when nobody has boxes, map elements or depth points.
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ class Supervision:
     motion: Tensor
     planning: Tensor
     map: Tensor
+    camera_depth: Tensor
 
     @classmethod
     def all_true(cls, batch_size: int, device: torch.device | str = "cpu") -> Supervision:
@@ -99,7 +107,7 @@ TENSOR_FIELDS: tuple[str, ...] = (
     "occ_semantics", "mask_camera", "flow", "future_semantics", "future_valid", "future_ego_from_ego",
     "gt_boxes", "gt_velocity", "gt_labels", "gt_box_mask", "gt_future", "gt_future_mask",
     "map_polylines", "map_labels", "map_mask", "ego_future", "ego_future_mask", "ego_history",
-    "ego_history_mask", "ego_velocity", "command",
+    "ego_history_mask", "ego_velocity", "command", "depth_points", "depth_camera", "depth_semantics",
 )
 """The tensor fields of :class:`Batch`, in declaration order."""
 
@@ -136,6 +144,9 @@ class Batch:
     ego_history_mask: Tensor
     ego_velocity: Tensor
     command: Tensor
+    depth_points: Tensor
+    depth_camera: Tensor
+    depth_semantics: Tensor
     supervision: Supervision
     tokens: list[str]
     scenes: list[str]
@@ -178,6 +189,7 @@ class Batch:
         x, y, z = self.occ_semantics.shape[1:] if self.occ_semantics.dim() == 4 else (0, 0, 0)
         nmax = int(self.gt_boxes.shape[1]) if self.gt_boxes.dim() == 3 else 0
         mmax = int(self.map_polylines.shape[1]) if self.map_polylines.dim() == 4 else 0
+        pmax = int(self.depth_points.shape[1]) if self.depth_points.dim() == 3 else 0
         expect: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
             "img_from_ego": ((b, c, 4, 4), torch.float32), "intrinsics": ((b, c, 3, 3), torch.float32),
             "ego_from_cam": ((b, c, 4, 4), torch.float32), "prev_ego_from_ego": ((b, 4, 4), torch.float32),
@@ -195,12 +207,15 @@ class Batch:
             "map_mask": ((b, mmax), torch.bool), "ego_future": ((b, FUTURE_STEPS, 3), torch.float32),
             "ego_future_mask": ((b, FUTURE_STEPS), torch.bool), "ego_history": ((b, 4, 3), torch.float32),
             "ego_history_mask": ((b, 4), torch.bool), "ego_velocity": ((b, 2), torch.float32),
-            "command": ((b,), torch.int64),
+            "command": ((b,), torch.int64), "depth_points": ((b, pmax, 3), torch.float32),
+            "depth_camera": ((b, pmax), torch.int64), "depth_semantics": ((b, pmax), torch.int64),
         }
         if self.images.dtype != torch.float32:
             self._fail(f"images must be float32, got {self.images.dtype}")
         if nmax < 1 or mmax < 1:
             self._fail(f"Nmax and Mmax must be >= 1 (got {nmax}, {mmax})")
+        if pmax < 1:
+            self._fail(f"Pmax (depth points) must be >= 1 (got {pmax})")
         for name, (shape, dtype) in expect.items():
             t = getattr(self, name)
             if tuple(t.shape) != shape or t.dtype != dtype:

@@ -14,7 +14,9 @@ GPU that costs next to nothing; on CPU it is the same work the workers would oth
 :func:`pack_samples` turns decoded shard samples into a PackedBatch: OpenCV JPEG decode (DCT-reduced
 when the model input is small), the augmentation drawn and its pixel map applied to the intrinsics
 and ``img_from_ego`` (so they describe the images the model will see), neutral values for absent
-label groups (their supervision flags say so), boxes and map elements padded to ``Nmax`` / ``Mmax`` >= 1.
+label groups (their supervision flags say so), boxes, map elements and depth points padded to
+``Nmax`` / ``Mmax`` / ``Pmax`` >= 1; depth points are mapped into the model images by each camera's
+stored -> model pixel map, the same one the intrinsics get.
 """
 
 from __future__ import annotations
@@ -43,7 +45,16 @@ from model.data.augment import (
 )
 from model.data.batch import Batch, Supervision
 from shards.reader import REDUCE_FLAGS
-from shards.sample import Agents, Calibration, EgoMotion, FutureOccupancy, MapElements, Occupancy, ShardSample
+from shards.sample import (
+    Agents,
+    Calibration,
+    CameraDepth,
+    EgoMotion,
+    FutureOccupancy,
+    MapElements,
+    Occupancy,
+    ShardSample,
+)
 
 __all__ = ["PackedBatch", "pack_samples", "concat_packed", "choose_reduce", "IMAGENET_MEAN", "IMAGENET_STD",
            "FLOW_DT"]
@@ -99,6 +110,9 @@ class PackedBatch:
     ego_history_mask: torch.Tensor
     ego_velocity: torch.Tensor
     command: torch.Tensor
+    depth_points: torch.Tensor
+    depth_camera: torch.Tensor
+    depth_semantics: torch.Tensor
     supervision: Supervision
     tokens: list[str]
     scenes: list[str]
@@ -193,6 +207,7 @@ def pack_samples(samples: Sequence[ShardSample], image_size: tuple[int, int],
         _put_agents(packed, i, sample.agents)
         _put_map(packed, i, sample.map)
         _put_ego(packed, i, sample.ego)
+        _put_depth(packed, i, sample.depth, cameras, sample.calib)
     return dataclasses.replace(packed, gt_box_mask=packed.gt_labels >= 0, map_mask=packed.map_labels >= 0)
 
 
@@ -208,6 +223,7 @@ def _absent_labels(samples: Sequence[ShardSample], decoded: Sequence[_Decoded], 
     wd = max(d.size[1] for d in decoded)
     n = max([1, *(len(s.agents.det_label) for s in samples if s.agents is not None)])
     m = max([1, *(len(s.map.labels) for s in samples if s.map is not None)])
+    p = max([1, *(len(s.depth.camera) for s in samples if s.depth is not None)])
     flags = np.array([s.supervision.as_tuple() for s in samples], bool).reshape(b, len(SUPERVISION_FLAGS))
 
     def zeros(*dims: int, dtype=torch.float32) -> torch.Tensor:
@@ -236,6 +252,7 @@ def _absent_labels(samples: Sequence[ShardSample], decoded: Sequence[_Decoded], 
         ego_future=zeros(b, f, 3), ego_future_mask=zeros(b, f, dtype=torch.bool),
         ego_history=zeros(b, HISTORY_STEPS, 3), ego_history_mask=zeros(b, HISTORY_STEPS, dtype=torch.bool),
         ego_velocity=zeros(b, 2), command=full(b, value=2),
+        depth_points=zeros(b, p, 3), depth_camera=full(b, p, value=-1), depth_semantics=full(b, p, value=0),
         supervision=Supervision(**{name: torch.from_numpy(flags[:, j].copy())
                                    for j, name in enumerate(SUPERVISION_FLAGS)}),
         tokens=[s.meta.token for s in samples], scenes=[s.meta.scene for s in samples],
@@ -313,16 +330,50 @@ def _put_ego(packed: PackedBatch, i: int, ego: Optional[EgoMotion]) -> None:
     packed.command.numpy()[i] = int(ego.command)
 
 
+def _put_depth(packed: PackedBatch, i: int, depth: Optional[CameraDepth], cameras: _Decoded,
+               calib: Calibration) -> None:
+    """Sample ``i``'s depth points in the model images: ``[u, v]`` of the label's original image
+    through the camera's stored -> model pixel map (the intrinsics' own), depth unchanged. A point
+    whose camera is absent or that the crop moved out of the image stays as padding (camera -1,
+    point 0, class 0)."""
+    if depth is None:
+        return
+    n = len(depth.camera)
+    cam = depth.camera.astype(np.int64)
+    uv1 = np.column_stack([depth.points[:, :2].astype(np.float64), np.ones(n)])
+    moved = np.zeros((n, 2))
+    for k in np.unique(cam):
+        sel = cam == k
+        h, w = (int(x) for x in depth.image_hw[k])
+        stored = (int(calib.image_size[k, 0]), int(calib.image_size[k, 1]))
+        if not calib.camera_present[k] or h <= 0 or w <= 0:
+            cam[sel] = -1
+            continue
+        # label pixels -> stored pixels (the same image unless the label was made at another size)
+        a = cameras.stored_to_model[k] @ resize_affine(stored[0] / w, stored[1] / h)
+        moved[sel] = uv1[sel] @ a[:2].T
+    out_h, out_w = packed.out_size
+    inside = ((moved[:, 0] >= -0.5) & (moved[:, 0] < out_w - 0.5) & (moved[:, 1] >= -0.5)
+              & (moved[:, 1] < out_h - 0.5) & (cam >= 0))
+    keep = np.flatnonzero(inside)
+    packed.depth_points.numpy()[i, keep, :2] = moved[keep]
+    packed.depth_points.numpy()[i, keep, 2] = depth.points[keep, 2]
+    packed.depth_camera.numpy()[i, keep] = cam[keep]
+    packed.depth_semantics.numpy()[i, keep] = depth.semantics[keep]
+
+
 @dataclass(frozen=True)
 class _Decoded:
     """One sample's cameras after decoding: per camera the ``(Hd, Wd, 3)`` uint8 BGR image (None when
-    absent), the decoded -> model pixel map, the model intrinsics and ``img_from_ego`` (float32)."""
+    absent), the decoded -> model pixel map, the model intrinsics and ``img_from_ego`` (float32), and
+    the stored -> model pixel map ``(C, 3, 3)`` float64 (identity for an absent camera)."""
 
     pixels: list
     size: tuple[int, int]
     warp: np.ndarray
     intrinsics: np.ndarray
     img_from_ego: np.ndarray
+    stored_to_model: np.ndarray
 
 
 def _decode(sample: ShardSample, image_size: tuple[int, int], rng: Optional[np.random.Generator],
@@ -357,6 +408,7 @@ def _decode(sample: ShardSample, image_size: tuple[int, int], rng: Optional[np.r
         raise DataError(f"cameras decode to different sizes {sorted(shapes)}", kind="corrupt_image", **fail)
     dh, dw, _ = shapes.pop()
     warp = np.tile(np.eye(3), (c, 1, 1))
+    stored_to_model = np.tile(np.eye(3), (c, 1, 1))
     intrinsics = np.zeros((c, 3, 3))
     img_from_ego = np.zeros((c, 4, 4))
     for k in present:
@@ -366,18 +418,20 @@ def _decode(sample: ShardSample, image_size: tuple[int, int], rng: Optional[np.r
         aug: ImageAug = (sample_image_aug(rng, (dw, dh), (out_w, out_h), aug_scale, aug_flip)
                          if rng is not None else centre_image_aug((dw, dh), (out_w, out_h)))
         warp[k] = aug.affine((dw, dh))
-        intrinsics[k] = warp[k] @ to_decoded @ calib.intrinsics[k]
+        stored_to_model[k] = warp[k] @ to_decoded
+        intrinsics[k] = stored_to_model[k] @ calib.intrinsics[k]
         img_from_ego[k] = projection_from(intrinsics[k], calib.ego_from_cam[k])
     return _Decoded(images, (dh, dw), warp.astype(np.float32), intrinsics.astype(np.float32),
-                    img_from_ego.astype(np.float32))
+                    img_from_ego.astype(np.float32), stored_to_model)
 
 
 def concat_packed(parts: Sequence[PackedBatch]) -> PackedBatch:
-    """Join packed batches along the batch axis (boxes and map elements re-padded to the longest)."""
+    """Join packed batches along the batch axis (boxes, map elements and depth points re-padded to the longest)."""
     if len(parts) == 1:
         return parts[0]
     nmax = max(p.gt_boxes.shape[1] for p in parts)
     mmax = max(p.map_polylines.shape[1] for p in parts)
+    pmax = max(p.depth_points.shape[1] for p in parts)
 
     def pad(t: torch.Tensor, n: int, value) -> torch.Tensor:
         if t.shape[1] == n:
@@ -387,7 +441,8 @@ def concat_packed(parts: Sequence[PackedBatch]) -> PackedBatch:
 
     padded = {"gt_boxes": (nmax, 0), "gt_velocity": (nmax, 0), "gt_labels": (nmax, -1), "gt_box_mask": (nmax, False),
               "gt_future": (nmax, 0), "gt_future_mask": (nmax, False), "map_polylines": (mmax, 0),
-              "map_labels": (mmax, -1), "map_mask": (mmax, False)}
+              "map_labels": (mmax, -1), "map_mask": (mmax, False), "depth_points": (pmax, 0),
+              "depth_camera": (pmax, -1), "depth_semantics": (pmax, 0)}
     out = {}
     for f in fields(PackedBatch):
         name = f.name

@@ -6,8 +6,10 @@ pedestrians with constant velocities. Everything is derived from that one world 
 agree: occupancy (below-ground voxels are 0 ignore, free space 17), a camera mask (the 80 m square
 around the ego), box flow, future occupancy resampled into the current ego frame (as the label store writes it) with its pose, boxes and agent
 futures, some of the lane dividers and road boundaries and a pedestrian crossing (closed polygon), ego future
-and history (LiDAR-origin waypoints, as the label store writes them), the driving command, six cameras in the nuScenes layout. Images are fixed noise (the
-model can only learn the scene through its parameters, which is what overfitting needs).
+and history (LiDAR-origin waypoints, as the label store writes them), the driving command, six cameras in the nuScenes layout, and camera
+depth points (centres of occupied voxels projected by the batch's own ``img_from_ego``, with their
+classes). Images are fixed noise (the model can only learn the scene through its parameters, which
+is what overfitting needs).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 import torch
 
 from datatools.boxes import points_in_boxes
-from datatools.classes import DETECTION_CLASSES, OCC_EMPTY
+from datatools.classes import DETECTION_CLASSES, OCC_EMPTY, OCC_NOISE
 from datatools.grid import GridSpec
 from model.config import GaussianADConfig
 from model.data.batch import Batch, Supervision
@@ -29,6 +31,8 @@ __all__ = ["make_synthetic_batch", "synthetic_cameras"]
 _CAM_YAWS_DEG = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)   # CAMERA_CHANNELS order
 _EGO_FROM_LIDAR = np.array([[1.0, 0.0, 0.0, 0.94], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.84], [0.0, 0.0, 0.0, 1.0]])
 """LiDAR 0.94 m ahead of and 1.84 m above the ego origin (nuScenes' LIDAR_TOP, rounded)."""
+_DEPTH_POINTS = 2048
+"""Camera depth points per synthetic sample at most (an even subsample of all that project)."""
 _BUILDINGS = ((np.array([10.0, 17.0, 0.0]), np.array([20.0, 6.0, 6.0])),
               (np.array([-15.0, -18.0, 0.0]), np.array([16.0, 8.0, 6.0])))
 
@@ -163,6 +167,15 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
 
     b, f32, i64 = batch_size, torch.float32, torch.int64
     labels, map_labels = stack("gt_labels", i64), stack("map_labels", i64)
+    depth = [_depth_points(s.occ_semantics, grid, img_from_ego, tuple(m.image_size)) for s in samples]
+    pmax = max([1, *(len(d[1]) for d in depth)])
+    depth_points = torch.zeros(b, pmax, 3)
+    depth_camera = torch.full((b, pmax), -1, dtype=i64)
+    depth_semantics = torch.zeros(b, pmax, dtype=i64)
+    for i, (uvd, cam, sem) in enumerate(depth):
+        depth_points[i, :len(cam)] = torch.as_tensor(uvd, dtype=f32)
+        depth_camera[i, :len(cam)] = torch.as_tensor(cam)
+        depth_semantics[i, :len(cam)] = torch.as_tensor(sem)
     return Batch(
         images=stack("images", f32), img_from_ego=tile(img_from_ego), intrinsics=tile(ks),
         ego_from_cam=tile(ego_from_cam), ego_from_lidar=tile(_EGO_FROM_LIDAR),
@@ -177,10 +190,40 @@ def make_synthetic_batch(cfg: GaussianADConfig, batch_size: int = 1, seed: int =
         ego_future=stack("ego_future", f32), ego_future_mask=torch.ones(b, steps, dtype=torch.bool),
         ego_history=stack("ego_history", f32), ego_history_mask=torch.ones(b, 4, dtype=torch.bool),
         ego_velocity=stack("ego_velocity", f32), command=torch.as_tensor([s.command for s in samples], dtype=i64),
+        depth_points=depth_points, depth_camera=depth_camera, depth_semantics=depth_semantics,
         supervision=Supervision.all_true(b),
         tokens=[f"synthetic{seed:04d}{i:03d}" for i in range(b)], prev_tokens=[""] * b,
         scenes=[f"synthetic-scene-{seed:04d}-{i:03d}" for i in range(b)],
     )
+
+
+def _depth_points(semantics: np.ndarray, grid: GridSpec, img_from_ego: np.ndarray,
+                  image_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera depth points of one sample: the centres of its occupied voxels (classes 1..16)
+    projected into every camera by ``img_from_ego`` ``(C, 4, 4)``, kept at depth >= 1 m inside the
+    ``image_hw`` image; at most :data:`_DEPTH_POINTS`, an even subsample, sorted by camera.
+
+    Returns:
+        ``uvd`` ``(P, 3)`` float64 ``[u px, v px, depth m]``, ``camera`` ``(P,)`` int64 and
+        ``semantics`` ``(P,)`` int64 occupancy ids.
+    """
+    flat = semantics.reshape(-1)
+    occupied = np.flatnonzero((flat != OCC_EMPTY) & (flat != OCC_NOISE))
+    centres = grid.voxel_centers().reshape(-1, 3)[occupied]
+    h, w = image_hw
+    uvd, cams, sems = [], [], []
+    for k, proj in enumerate(img_from_ego):
+        p = centres @ proj[:3, :3].T + proj[:3, 3]
+        d = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = p[:, 0] / d, p[:, 1] / d
+        keep = (d >= 1.0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        uvd.append(np.column_stack([u[keep], v[keep], d[keep]]))
+        cams.append(np.full(int(keep.sum()), k, np.int64))
+        sems.append(flat[occupied[keep]].astype(np.int64))
+    uvd_all, cam_all, sem_all = np.concatenate(uvd), np.concatenate(cams), np.concatenate(sems)
+    take = np.unique(np.linspace(0, len(cam_all) - 1, min(len(cam_all), _DEPTH_POINTS)).astype(np.int64))
+    return uvd_all[take], cam_all[take], sem_all[take]
 
 
 def _sample(rng: np.random.Generator, cfg: GaussianADConfig, grid: GridSpec) -> _Sample:
