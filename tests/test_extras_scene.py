@@ -72,8 +72,9 @@ def test_real_sequence_flags_and_reasons(realdata_dir, tmp_path):
     first = se.keyframe(0)
     assert set(first.flags) == set(EXTRA_FLAGS)
     assert first.flags == {"mask_lidar": True, "mask_camera": False, "flow": True, "future_occupancy": True,
-                           "detection": True, "motion": True, "planning": True, "map": False}
-    assert first.reasons["mask_camera"] == "the sample has no camera"
+                           "detection": True, "motion": True, "planning": True, "map": False,
+                           "camera_depth": False}
+    assert first.reasons["mask_camera"] == "the sample has no camera" == first.reasons["camera_depth"]
     assert "no map expansion" in first.reasons["map"]
     assert set(first.reasons) == {f for f, v in first.flags.items() if not v}
     assert set(first.label_arrays) == {"mask_lidar", "flow"}  # no made-up camera mask
