@@ -10,8 +10,10 @@ DEMO_DIR ?= demo_out
 # torch is installed first at a version with a CPU wheel; the project itself only asks torch>=2.1,
 # so users with GPUs keep the CUDA build they have.
 TORCH_SPEC ?= torch==2.13.0
-# spconv and torchvision have CPU and CUDA builds: cli/wheels.py picks them from torch.version.cuda.
-# Overrides: SPCONV=cpu|spconv-cu118|spconv-cu120|spconv-cu121|spconv-cu124|spconv-cu126,
+# spconv and torchvision have CPU and CUDA builds: cli/wheels.py picks them from torch.version.cuda,
+# torch.version.hip and the GPU, and prints the choice and its reason (CUDA 12.7+, 13.x, ROCm and GPUs
+# newer than spconv's kernels get spconv-triton, with spconv's CPU build beside it for CPU tensors).
+# Overrides: SPCONV=cpu|triton|spconv-cu118|spconv-cu120|spconv-cu121|spconv-cu124|spconv-cu126,
 # TORCHVISION=auto|yes|no (auto: only beside a CUDA torch). After changing one: rm -f .venv/.installed
 SPCONV ?=
 TORCHVISION ?= auto
@@ -37,7 +39,8 @@ $(STAMP): pyproject.toml cli/wheels.py
 	  if [ -n "$$tv" ]; then echo "$(PIP) install -q --no-deps '$$tv'"; $(PIP) install -q --no-deps "$$tv" \
 	    || echo "torchvision could not be installed: the backbone keeps its plain deformable convolution"; fi
 	$(WHEELS) check
-	$(PY) -c "import open3d, spconv.pytorch, nuscenes, webdataset, torch; print('environment ready: torch', torch.__version__)"
+	$(PY) -c "import open3d, nuscenes, webdataset, torch; from model.nn.spconv_compat import spconv; \
+	  print('environment ready: torch', torch.__version__, '- sparse convolution:', spconv)"
 	touch $(STAMP)
 
 # The main job end to end on the embedded synthetic world; every step is a user-facing command.
