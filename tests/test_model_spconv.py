@@ -90,7 +90,7 @@ def test_installed_build_is_what_the_setup_table_says_and_the_cuda_error_names_t
     from cli.wheels import SPCONV_BUILDS, installed_spconv
     from model.nn.spconv_compat import cpu_build_on_cuda_error
 
-    (name,) = installed_spconv()
+    (name,) = [n for n in installed_spconv() if n != "spconv-triton"]   # spconv-triton has its own module
     build = next(b for b in SPCONV_BUILDS if b.package == name)
     assert CPU_ONLY_BUILD == (build.cuda is None)
     msg = str(cpu_build_on_cuda_error("12.4"))
