@@ -25,6 +25,7 @@ from model.eval.evaluate import EvalConfig, evaluate
 from model.losses.class_weights import occupancy_label_counts
 from model.losses.occupancy_loss import class_weights_from_counts
 from model.nn.gaussianad import build_model, compute_losses
+from model.nn.spconv_compat import describe_backend
 from model.nn.temporal import TemporalFusion
 from model.nn.weights import random_frozen_backbone
 from model.train.checkpoint import load_checkpoint
@@ -251,8 +252,11 @@ def test_occupancy_class_weights_come_from_the_training_label_counts(shard_dir, 
     assert counts[4] > 0 and counts[11] > 0 and counts[OCC_EMPTY] > counts[4]     # cars, road, mostly empty
     assert occupancy_label_counts(train_data.shard_paths(shard_dir)) == tuple(int(c) for c in counts[1:])
     expected = class_weights_from_counts([int(c) for c in counts[1:]])
-    recorded = json.loads((run.out / "config.json").read_text())["model"]["loss"]["occ_class_weights"]
+    doc = json.loads((run.out / "config.json").read_text())
+    recorded = doc["model"]["loss"]["occ_class_weights"]
     np.testing.assert_allclose(recorded, expected, atol=1e-6)
+    # the sparse-convolution backend the run was built with, and why, beside the config
+    assert doc["sparse_conv"] == describe_backend() and doc["sparse_conv"]["reason"]
     ck = load_checkpoint(summary.checkpoint)
     assert ck.config["model"]["loss"]["occ_class_weights"] == recorded     # resume and evaluation use them
     assert recorded[16] < recorded[3]                                      # frequent empty weighs less than car

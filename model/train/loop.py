@@ -51,6 +51,7 @@ from model.losses.total import LOSS_TERMS as _TERM_TABLE
 from model.nn.gaussianad import LossOutput, build_model, compute_losses
 from model.nn.occupancy import NUM_OCC_CHANNELS
 from model.nn.output import ModelOutput
+from model.nn.spconv_compat import describe_backend
 from model.nn.temporal import TemporalFrame, TemporalState
 from model.nn.weights import random_frozen_backbone
 from model.train.checkpoint import (
@@ -552,7 +553,7 @@ class _RunLog:
         if not ctx.is_main:
             return
         (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(config_doc, indent=1, sort_keys=True))
+        (out / "config.json").write_text(json.dumps({**config_doc, "sparse_conv": describe_backend()}, indent=1, sort_keys=True))
         self.file = open(out / "metrics.jsonl", "a")
         if run.train.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
