@@ -21,11 +21,17 @@ every line measured on CUDA carries ``"gpu"`` (``torch.cuda.get_device_name``):
   with the transfer to the device), beside the step rate;
 - ``jpeg``: the six real 1600 x 900 nuScenes photos decoded by OpenCV on one CPU thread (the loader's
   decoder) and by ``torchvision.io.decode_jpeg`` on each device where torchvision runs (nvJPEG on CUDA);
+- ``spconv_parity``: the model's own sparse layers (the encoder's SubMConv3d stack, the temporal
+  SubMConv4d, the neck's SubMConv3d / strided SparseConv3d / max pool) with identical weights and
+  inputs on each installed GPU backend (spconv's CUDA build, spconv-triton), forward and backward in
+  fp32 and under bf16 autocast: relative differences of outputs, input and weight gradients, where both
+  run (``spconv_backends`` says which do, and why not); ``spconv_step``: one ``tiny`` and one ``paper``
+  training step (bf16) with each backend;
 - ``ddp``: DistributedDataParallel over NCCL (gloo on CPU) with one rank in this process, against
   plain training from the same seed; with two or more GPUs also ``torchrun`` of ``gaussianad-train``
   over all of them.
 
-    .venv/bin/python bench/gpu.py [--parts splat,dcn,paper,tiny,jpeg,ddp] [--out bench_out/gpu-check.jsonl]
+    .venv/bin/python bench/gpu.py [--parts splat,dcn,paper,tiny,jpeg,spconv,ddp] [--out bench_out/gpu-check.jsonl]
     make gpu-check                      # the same, after checking the installed wheels
 
 Exit status: 0 when every part ran (an out-of-memory step is a result, not a failure), 1 when a part
@@ -64,7 +70,7 @@ from model.nn.deform_conv import ModulatedDeformConv2d, resolve_dcn_impl, torchv
 from model.nn.splat import splat  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("splat", "dcn", "paper", "tiny", "jpeg", "ddp")
+PARTS = ("splat", "dcn", "paper", "tiny", "jpeg", "spconv", "ddp")
 VERSION = "v1.0-synth"
 
 
@@ -129,7 +135,8 @@ def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
 
 # --------------------------------------------------------------------------------------------- env
 def _env(rep: _Report, cuda: bool) -> None:
-    from cli.wheels import installed_spconv, spconv_mismatch
+    from cli.wheels import choice_for_torch, installed_spconv, spconv_mismatch
+    from model.nn.spconv_compat import describe_backend
 
     installed = installed_spconv()
     try:
@@ -138,12 +145,20 @@ def _env(rep: _Report, cuda: bool) -> None:
         spconv_info = {"spconv_cpu_only_build": bool(CPU_ONLY_BUILD), "spconv_cuda_archs": sorted(COMPILED_CUDA_ARCHS)}
     except Exception as exc:
         spconv_info = {"spconv_error": str(exc)[:300]}
+    try:
+        spconv_info["spconv_setup_choice"] = choice_for_torch().record()
+    except Exception as exc:
+        spconv_info["spconv_setup_choice"] = {"error": str(exc)[:300]}
+    spconv_info["sparse_conv"] = describe_backend()
     rec = {"part": "env", "torch": torch.__version__, "torch_cuda": torch.version.cuda, "cuda_available": cuda,
            "gpu_count": torch.cuda.device_count() if cuda else 0,
            "gpus": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if cuda else [],
            "cpu_count": os.cpu_count(), "cpu_threads": torch.get_num_threads(),
            "machine": platform.processor() or platform.machine(), "python": platform.python_version(),
-           "spconv_dists": installed, "wheels_problem": spconv_mismatch(torch.__version__, torch.version.cuda, installed),
+           "spconv_dists": installed,
+           "wheels_problem": spconv_mismatch(torch.__version__, torch.version.cuda, installed,
+                                             torch_hip=getattr(torch.version, "hip", None),
+                                             capability=torch.cuda.get_device_capability(0) if cuda else None),
            **spconv_info, "dcn_auto": resolve_dcn_impl("auto"), "torchvision": torchvision_status()}
     rep.emit(rec, torch.device("cuda") if cuda else None)
     if not cuda:
@@ -413,6 +428,159 @@ def _jpeg(rep: _Report, devices: list[torch.device], seconds: float) -> None:
                   "batched": True, "images_per_s": round(r, 1)}, dev)
 
 
+# ------------------------------------------------------------------------------------------ spconv
+SPCONV_TOLERANCE = {"fp32": 1e-4, "bf16": 3e-2}
+"""Largest relative difference (of the largest magnitude) accepted between two backends: fp32 sums in
+another order; bf16 rounds each product's inputs to 8 bits of mantissa."""
+
+
+def _device_backends(dev: torch.device) -> tuple[list[str], dict[str, str]]:
+    """The installed sparse-convolution backends that run on ``dev``, and why each other one does not."""
+    from model.nn.spconv_compat import SpconvBuildError, installed_backends, load_backend
+
+    ok, why = [], {}
+    for name in installed_backends():
+        try:
+            load_backend(name)
+        except SpconvBuildError as exc:
+            why[name] = str(exc)[:300]
+            continue
+        if name == "spconv" and dev.type == "cuda":
+            from spconv.cppconstants import CPU_ONLY_BUILD
+
+            if CPU_ONLY_BUILD:
+                why[name] = "spconv is its CPU-only build"
+                continue
+        if name == "triton" and dev.type != "cuda":
+            why[name] = "spconv-triton's kernels run on GPU tensors only"
+            continue
+        ok.append(name)
+    return ok, why
+
+
+def _sparse_layers(cfg, seed: int) -> dict[str, tuple[torch.nn.Module, Callable[[torch.device], tuple]]]:
+    """The model's sparse modules built with the active backend, each with a maker of its inputs
+    (features and Gaussian means spread over the grid; two history frames for the temporal fusion)."""
+    from model.nn.encoder import SparseSelfEncoding
+    from model.nn.gaussians import GaussianSet
+    from model.nn.neck import SparseNeck
+    from model.nn.temporal import TemporalFrame, TemporalFusion
+
+    m = cfg.model
+    d, n = m.embed_dim, min(m.num_gaussians, 25600)
+    lo, hi = torch.tensor(m.grid.range_min), torch.tensor(m.grid.range_max)
+
+    def means(g: torch.Generator) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(1, n, 3, generator=g)
+
+    def feats(g: torch.Generator, k: int = d) -> torch.Tensor:
+        return torch.randn(1, n, k, generator=g)
+
+    def enc_inputs(dev: torch.device) -> tuple:
+        g = torch.Generator().manual_seed(seed)
+        return (feats(g).to(dev).requires_grad_(), means(g).to(dev))
+
+    def temporal_inputs(dev: torch.device) -> tuple:
+        g = torch.Generator().manual_seed(seed)
+        f, x = feats(g).to(dev).requires_grad_(), means(g).to(dev)
+        hist = tuple(TemporalFrame(means(g).to(dev), feats(g).to(dev), torch.ones(1, dtype=torch.bool, device=dev))
+                     for _ in range(m.temporal.history_frames))
+        return (f, x, hist)
+
+    def neck_inputs(dev: torch.device) -> tuple:
+        g = torch.Generator().manual_seed(seed)
+        rot = torch.nn.functional.normalize(torch.randn(1, n, 4, generator=g), dim=-1)
+        gs = GaussianSet(means(g), 0.5 + torch.rand(1, n, 3, generator=g), rot, torch.rand(1, n, generator=g),
+                         torch.randn(1, n, 16, generator=g), feats(g))
+        gs = GaussianSet(*(t.to(dev) for t in (gs.means, gs.scales, gs.rotations, gs.opacities, gs.semantics)),
+                         gs.features.to(dev).requires_grad_())
+        return (gs,)
+
+    torch.manual_seed(seed)
+    e = m.encoder
+    return {"encoder_self": (SparseSelfEncoding(d, m.grid, e.self_voxel_size, e.self_conv_layers), enc_inputs),
+            "temporal": (TemporalFusion(d, m.grid, m.temporal.voxel_size, m.temporal.history_frames), temporal_inputs),
+            "neck": (SparseNeck(d, m.grid, m.heads.neck_voxel_size), neck_inputs)}
+
+
+def _run_sparse(layer: torch.nn.Module, inputs: tuple, dev: torch.device, dtype: str) -> dict[str, torch.Tensor]:
+    """Forward and backward of one layer; its output, the gradient of its features input and of each weight."""
+    layer.zero_grad(set_to_none=True)
+    with _autocast(dev, "bf16" if dtype == "bf16" else "off"):
+        out = layer(*inputs)
+    y = out.features if hasattr(out, "features") else out
+    upstream = torch.randn(y.shape, generator=torch.Generator().manual_seed(7)).to(dev)
+    (y.float() * upstream).sum().backward()
+    x = inputs[0].features if hasattr(inputs[0], "features") else inputs[0]
+    res = {"output": y.detach().float().cpu(), "grad_input": x.grad.detach().cpu()}
+    x.grad = None
+    res.update({f"grad_{k}": p.grad.detach().cpu() for k, p in layer.named_parameters() if p.grad is not None})
+    return res
+
+
+def _spconv_parity(rep: _Report, dev: torch.device, backends: list[str], preset: str, overrides: list[str],
+                   dtypes: tuple[str, ...]) -> None:
+    """The model's sparse layers on ``backends[0]`` against ``backends[1]`` (same weights, same inputs)."""
+    from model.nn.spconv_compat import using_backend
+
+    cfg = build_config(preset, dict(o.split("=", 1) for o in overrides))
+    results: dict[str, dict[str, dict[str, dict[str, torch.Tensor]]]] = {}
+    weights: dict[str, dict] = {}
+    for b in backends:
+        with using_backend(b):
+            for name, (layer, make) in _sparse_layers(cfg, 0).items():
+                if name in weights:
+                    layer.load_state_dict(weights[name], strict=True)   # the first backend's weights
+                else:
+                    weights[name] = {k: v.clone() for k, v in layer.state_dict().items()}
+                layer = layer.to(dev).train()
+                for dtype in dtypes:
+                    results.setdefault(name, {}).setdefault(dtype, {})[b] = _run_sparse(layer, make(dev), dev, dtype)
+    ref, other = backends[0], backends[1]
+    for name, by_dtype in results.items():
+        for dtype, by_backend in by_dtype.items():
+            a, b = by_backend[ref], by_backend[other]
+            errs = {k: _rel_err(b[k], a[k]) for k in a}
+            tol = SPCONV_TOLERANCE[dtype]
+            rep.emit({"part": "spconv_parity", "device": dev.type, "preset": preset, "layer": name, "dtype": dtype,
+                      "reference": ref, "other": other, "output_shape": list(a["output"].shape), "rel_err": errs,
+                      "tolerance": tol, "equal": all(e <= tol for e in errs.values())}, dev)
+
+
+def _spconv_step(rep: _Report, dev: torch.device, backends: list[str], presets: list[str], steps: int,
+                 overrides: list[str]) -> None:
+    """Seconds per training step of each preset with each backend (bf16 on CUDA)."""
+    from model.nn.spconv_compat import using_backend
+
+    for preset in presets:
+        for b in backends:
+            with using_backend(b):
+                try:
+                    res = measure_train_step(preset, dev, amp="bf16", batch_size=1, steps=steps, warmup=1,
+                                             overrides=overrides if preset == "tiny" else ())
+                except torch.cuda.OutOfMemoryError as exc:
+                    rep.emit({"part": "spconv_step", "device": dev.type, "preset": preset, "backend": b,
+                              "fits": False, "error": str(exc)[:300]}, dev)
+                    continue
+            rep.emit({"part": "spconv_step", "device": dev.type, "preset": preset, "backend": b, "fits": True,
+                      **res}, dev)
+
+
+def _spconv(rep: _Report, dev: torch.device, steps: int, overrides: list[str], cpu_check: bool) -> None:
+    """Which backends run on ``dev``; their parity where two do and their step times. On the CPU
+    (``cpu_check``) spconv runs against itself at the tiny preset: a check of this harness."""
+    ok, why = _device_backends(dev)
+    rep.emit({"part": "spconv_backends", "device": dev.type, "runs": ok, "does_not_run": why}, dev)
+    pair = ok[:2] if len(ok) >= 2 else (ok * 2 if cpu_check and ok else [])
+    dtypes = ("fp32", "bf16") if dev.type == "cuda" else ("fp32",)
+    if pair:
+        _spconv_parity(rep, dev, pair, "tiny" if cpu_check else "paper", overrides if cpu_check else [], dtypes)
+    else:
+        rep.emit({"part": "spconv_parity", "device": dev.type,
+                  "skipped": f"needs two backends that run here; runs: {ok}, does not run: {why}"}, dev)
+    _spconv_step(rep, dev, ok, ["tiny"] if cpu_check else ["tiny", "paper"], steps, overrides)
+
+
 # --------------------------------------------------------------------------------------------- ddp
 def _free_port() -> int:
     with socket.socket() as s:
@@ -501,6 +669,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--tiny-steps", type=int, default=50)
     ap.add_argument("--loader-batches", type=int, default=40)
     ap.add_argument("--ddp-steps", type=int, default=5)
+    ap.add_argument("--spconv-steps", type=int, default=3, help="spconv: timed training steps per preset and backend")
+    ap.add_argument("--spconv-cpu", action="store_true", help="spconv: also on the CPU with the backends that run "
+                    "there (spconv against itself at the tiny preset with --override: checks the harness)")
     ap.add_argument("--shards", type=Path, default=None, help="a shard manifest to train tiny on (default: build "
                     "shards of the synthetic world into --work)")
     ap.add_argument("--split", default="train", help="the split of --shards to train on")
@@ -553,6 +724,11 @@ def main(argv: Optional[list[str]] = None) -> int:
                                                                      args.override, args.work, args.loader_batches))
     if "jpeg" in parts:
         rep.run("jpeg", lambda: _jpeg(rep, devices, 2.0))
+    if "spconv" in parts:
+        if cuda:
+            rep.run("spconv", lambda: _spconv(rep, gpu, args.spconv_steps, [], False))
+        if args.spconv_cpu:
+            rep.run("spconv", lambda: _spconv(rep, cpu, args.spconv_steps, args.override, True))
     if "ddp" in parts:
         for dev in devices:
             rep.run("ddp", lambda dev=dev: _ddp_one_rank(rep, dev, args.ddp_steps, args.override))

@@ -68,6 +68,26 @@ def test_tiny_training_loader_and_ddp_parts_on_cpu(tmp_path):
 
 
 @pytest.mark.slow
+def test_spconv_backend_part_on_cpu_checks_its_harness_and_times_tiny(tmp_path):
+    overrides = [w for k, v in train_data.MICRO_OVERRIDES.items() for w in ("--override", f"{k}={v}")]
+    proc, lines = _run(tmp_path, "--parts", "spconv", "--spconv-cpu", "--spconv-steps", "1", *overrides)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (env,) = _parts(lines, "env")
+    assert env["sparse_conv"]["backend"] in ("spconv", "triton") and env["spconv_setup_choice"]["reason"]
+    (cpu,) = [r for r in _parts(lines, "spconv_backends") if r["device"] == "cpu"]
+    assert cpu["runs"] == ["spconv"]                      # spconv-triton, where installed, needs a GPU
+    if "triton" in cpu["does_not_run"]:
+        assert "GPU" in cpu["does_not_run"]["triton"]
+    parity = [r for r in _parts(lines, "spconv_parity") if r["device"] == "cpu"]
+    assert {r["layer"] for r in parity} == {"encoder_self", "temporal", "neck"}
+    for r in parity:    # one backend against itself on one thread: the harness copies weights and inputs exactly
+        assert r["dtype"] == "fp32" and r["equal"] and set(r["rel_err"].values()) == {0.0}
+        assert "output" in r["rel_err"] and "grad_input" in r["rel_err"] and len(r["rel_err"]) > 3
+    (step,) = [r for r in _parts(lines, "spconv_step") if r["device"] == "cpu"]
+    assert step["preset"] == "tiny" and step["backend"] == "spconv" and step["fits"] and step["seconds_per_step"] > 0
+
+
+@pytest.mark.slow
 def test_a_failing_part_is_an_error_line_and_exit_1_and_unknown_parts_are_refused(tmp_path):
     proc, lines = _run(tmp_path, "--parts", "tiny", "--shards", str(tmp_path / "missing" / "manifest.json"))
     assert proc.returncode == 1
