@@ -1,7 +1,9 @@
 """`gaussianad-eval`: evaluate a checkpoint on shards; write a metrics JSON and print a table.
 
 Beside the model it scores input-free baselines fitted on the manifest's ``train`` split (per-voxel
-occupancy prior, Copy & Paste oracle, per-command mean plan, constant velocity), under ``baselines``.
+occupancy prior, Copy & Paste oracle, per-command mean plan, constant velocity), under ``baselines``,
+and (unless ``--no-ablation``) the camera ablation: the same checkpoint with each sample's images
+swapped for another scene's and with blank images, under ``ablations`` with the camera gain.
 
     gaussianad-eval --checkpoint RUN/checkpoints/step-00002000.pt --manifest S/manifest.json --split val \\
         --out RUN/eval.json [--dataroot D] [--render 4]
@@ -45,6 +47,8 @@ def eval_command(
     progress: bool = typer.Option(True, help="show a progress bar"),
     baseline_split: str = typer.Option("train", help="the manifest split whose labels fit the input-free baselines"),
     baselines: bool = typer.Option(True, help="score the input-free baselines beside the model"),
+    ablation: bool = typer.Option(True, help="camera ablation: score the same checkpoint with each sample's images "
+                                  "swapped for another scene's and with blank images"),
 ) -> None:
     """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
     from model.data.loader import resolve_data_source
@@ -59,13 +63,14 @@ def eval_command(
     with handle_errors():
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
         pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
-        train_data = training_split_source(data, baseline_split) if baselines else None
+        train_split = training_split_source(data, baseline_split)
+        train_data = train_split if baselines else None
         if baselines and train_data is None:
             typer.echo(f"no {baseline_split!r} split in the shards' manifest: no baselines", err=True)
         elif train_data is not None and split == baseline_split:
             typer.echo(f"evaluating the {split!r} split the baselines are fitted on: they see its labels", err=True)
         report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device.value, max_samples, progress, render,
-                                     pictures if render else None, train_data))
+                                     pictures if render else None, train_data, ablation, train_split))
     write_report(report, out)
     typer.echo(format_table(report))
     typer.echo(f"metrics written to {out}" + (f"; pictures in {pictures}" if render else ""))

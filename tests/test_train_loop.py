@@ -214,7 +214,7 @@ def test_history_reaches_the_temporal_block_in_training_and_evaluation(shard_dir
         trained = list(seen)
         seen.clear()
         evaluate(EvalConfig(summary.checkpoint, resolve_data_source(manifest=str(shard_dir / "manifest.json")),
-                            device="cpu", max_samples=6, progress=False))
+                            device="cpu", max_samples=6, progress=False, ablation=False))
     finally:
         handle.remove()
     assert len(trained) == 4 and trained[0] == 0 and sum(trained[1:]) >= 4

@@ -21,12 +21,16 @@ fitted on the training split's labels (``EvalConfig.baseline_data``): the per-vo
 (also as a forecast), Copy & Paste of the present labels (an oracle: it reads the current ground
 truth), the per-command mean plan and constant velocity (which uses the ego's own past). The table
 marks every model row that does not beat its prior.
+
+The camera ablation (:mod:`model.eval.ablation`, ``EvalConfig.ablation``, on by default) runs the
+same checkpoint on the same samples twice more, in the same loop: with each sample's images swapped
+for another scene's, and with blank images; each pass carries its own temporal state and is scored
+by the same accumulators (:class:`model.eval.scores.PassScores`). The decoded sample and its packed
+labels serve all three passes; only the swapped pass reads its donor keyframe's sample once more.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 from dataclasses import dataclass
@@ -44,22 +48,26 @@ from datatools.supervision import OCC_UNKNOWN
 from model.config import GaussianADConfig, config_from_dict
 from model.data.loader import DataSource
 from model.data.packed import PackedBatch, pack_samples
-from model.eval.metrics.baselines import TrainingPriors, constant_velocity_plan, fit_training_priors
-from model.eval.metrics.detection import (
-    DetectionPrediction,
-    DetectionResult,
-    evaluate_detection_from_arrays,
-    evaluate_detection_with_dataroot,
+from model.eval.ablation import (
+    CAMERA_GAIN_THRESHOLD,
+    AblationPasses,
+    AblationReport,
+    DonorImages,
+    DonorPlan,
+    choose_donors,
+    scene_index,
 )
+from model.eval.metrics.baselines import TrainingPriors, constant_velocity_plan, fit_training_priors
+from model.eval.metrics.detection import DetectionResult
 from model.eval.metrics.forecasting import ForecastAccumulator, ForecastResult
-from model.eval.metrics.map_ap import MapAPAccumulator
 from model.eval.metrics.occupancy import OccupancyAccumulator, OccupancyResult
 from model.eval.metrics.planning import BevGrid, PlanningAccumulator, PlanningResult, future_obstacles
-from model.losses.label_pool import pool_factor
+from model.eval.scores import PassMetrics, PassScores, upsample_labels
 from model.nn.gaussianad import build_model
 from model.nn.output import ModelOutput
 from model.nn.temporal import TemporalState
 from model.train.checkpoint import load_checkpoint
+from shards.manifest import MANIFEST_JSON, ShardManifest
 from shards.reader import open_shards
 from shards.sample import ShardSample
 
@@ -83,6 +91,9 @@ class EvalConfig:
         render_dir: where those PNGs go (required when ``render`` > 0).
         baseline_data: the training split's shards the input-free baselines are fitted on (None: no
             baselines; see :func:`training_split_source`).
+        ablation: run the camera ablation beside the model (:mod:`model.eval.ablation`).
+        donor_data: the training split's shards, whose scenes lend their images when the evaluated
+            split holds a single scene (None: ``baseline_data``).
     """
 
     checkpoint: Path
@@ -95,6 +106,8 @@ class EvalConfig:
     render: int = 0
     render_dir: Optional[Path] = None
     baseline_data: Optional[DataSource] = None
+    ablation: bool = True
+    donor_data: Optional[DataSource] = None
 
 
 @dataclass(frozen=True)
@@ -146,6 +159,7 @@ class EvalReport:
         detection: the devkit's mAP / NDS (None when no sample had boxes).
         counts: samples that had each metric's labels.
         baselines: the input-free baselines on the same samples (None without training labels).
+        ablations: the camera ablation on the same samples (None when not asked for).
     """
 
     checkpoint: str
@@ -159,16 +173,20 @@ class EvalReport:
     map: Optional[Any]
     counts: dict[str, int]
     baselines: Optional[BaselineReport] = None
+    ablations: Optional[AblationReport] = None
+
+    @property
+    def metrics(self) -> PassMetrics:
+        """The model's metrics, as each ablation's are held."""
+        return PassMetrics(self.planning, self.occupancy_all, self.occupancy_camera, self.forecasting,
+                           self.detection, self.map, self.counts)
 
     def to_dict(self) -> dict:
         def d(x):
             return None if x is None else x.to_dict()
 
         return _clean({"checkpoint": self.checkpoint, "step": self.step, "num_samples": self.num_samples,
-                       "counts": self.counts, "planning": d(self.planning),
-                       "occupancy": {"all": d(self.occupancy_all), "camera_mask": d(self.occupancy_camera)},
-                       "forecasting": d(self.forecasting), "detection": d(self.detection), "map": d(self.map),
-                       "baselines": d(self.baselines)})
+                       **self.metrics.to_dict(), "baselines": d(self.baselines), "ablations": d(self.ablations)})
 
 
 def _clean(x: Any) -> Any:
@@ -180,16 +198,6 @@ def _clean(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
-
-
-def upsample_labels(pred: np.ndarray, label_shape: tuple[int, int, int]) -> np.ndarray:
-    """Predicted ids on a coarse grid ``(..., X', Y', Z')`` -> the label grid ``(..., X, Y, Z)`` by block repeat."""
-    f = pool_factor(tuple(label_shape), tuple(pred.shape[-3:]))
-    out = pred
-    for axis, k in zip((-3, -2, -1), f):
-        if k > 1:
-            out = np.repeat(out, k, axis=axis)
-    return out
 
 
 def _device(pref: str) -> torch.device:
@@ -229,10 +237,12 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
                         cfg.data.description, kind="grid_mismatch")
     image_size = tuple(model_cfg.model.image_size)
 
-    scores = _ModelScores(label_grid)
+    scores = PassScores(label_grid)
     base = None
     if cfg.baseline_data is not None:
         base = _Baselines(fit_training_priors(open_shards(list(cfg.baseline_data.urls))), scores.planning.bev)
+    ablation = (AblationPasses(model, label_grid, _donor_images(cfg), device, image_size, sequential)
+                if cfg.ablation else None)
     state: Optional[TemporalState] = None
     n = 0
     with torch.no_grad(), tqdm(desc="eval", unit="sample", disable=not cfg.progress) as bar:
@@ -240,7 +250,8 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
             if cfg.max_samples is not None and n >= cfg.max_samples:
                 break
             packed = pack_samples([sample], image_size, None, sequential=sequential, grid=label_grid)
-            out = model(packed.to(device), state if sequential else None)
+            batch = packed.to(device)
+            out = model(batch, state if sequential else None)
             state = out.state
             n += 1
             bar.update(1)
@@ -248,11 +259,34 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
             scores.add(sample, packed, out, obstacles)
             if base is not None:
                 base.add(sample, packed, obstacles)
+            if ablation is not None:
+                ablation.add(sample, packed, batch, obstacles)
             if n <= cfg.render:
                 _render(cfg, sample, packed, out, label_grid, n)
     if n == 0:
         raise DataError("no sample to evaluate", cfg.data.description, kind="missing_shards")
-    return scores.report(cfg, ck.step, n, base.result(cfg.baseline_data.description) if base is not None else None)
+    version = _version(cfg) if cfg.dataroot is not None else None
+    metrics = scores.result(cfg.dataroot, version)
+    return EvalReport(checkpoint=str(cfg.checkpoint), step=ck.step, num_samples=n, planning=metrics.planning,
+                      occupancy_all=metrics.occupancy_all, occupancy_camera=metrics.occupancy_camera,
+                      forecasting=metrics.forecasting, detection=metrics.detection, map=metrics.map,
+                      counts=metrics.counts,
+                      baselines=base.result(cfg.baseline_data.description) if base is not None else None,
+                      ablations=ablation.result(metrics, cfg.dataroot, version) if ablation is not None else None)
+
+
+def _donor_images(cfg: EvalConfig) -> DonorImages:
+    """The swapped pass's donors (:func:`model.eval.ablation.choose_donors`) over the scenes of the
+    evaluated shards, falling back to the training split's (``donor_data``, else ``baseline_data``)."""
+    found = _manifest_file(cfg.data)
+    if found is None:
+        return DonorImages(DonorPlan({}, "", "no shard manifest: the scenes and their byte offsets are unknown"), {})
+    index = scene_index(ShardManifest.load(found), found.parent, cfg.data.urls)
+    train = cfg.donor_data if cfg.donor_data is not None else cfg.baseline_data
+    train_file = _manifest_file(train) if train is not None else None
+    fallback = scene_index(ShardManifest.load(train_file), train_file.parent, train.urls) if train_file else {}
+    plan = choose_donors(list(index), list(fallback), "training split")
+    return DonorImages(plan, {**fallback, **index})
 
 
 def _obstacles(sample: ShardSample, bev: BevGrid) -> Optional[np.ndarray]:
@@ -263,78 +297,6 @@ def _obstacles(sample: ShardSample, bev: BevGrid) -> Optional[np.ndarray]:
     if not (sup.planning and sup.motion and ag is not None):
         return None
     return future_obstacles(ag.boxes, ag.det_label, ag.future, ag.future_valid.astype(bool), bev)
-
-
-class _ModelScores:
-    """The model's metric accumulators over the evaluated samples, each fed the samples that have
-    its labels, and the counts of those samples (see :class:`EvalReport`)."""
-
-    def __init__(self, label_grid: GridSpec) -> None:
-        self.grid = label_grid
-        self.planning = PlanningAccumulator(bev=BevGrid.from_grid(label_grid))
-        self.occ_all, self.occ_cam = OccupancyAccumulator(), OccupancyAccumulator()
-        self.forecast, self.map = ForecastAccumulator(), MapAPAccumulator()
-        self.det_pred: dict[str, DetectionPrediction] = {}
-        self.det_gt: dict[str, DetectionPrediction] = {}
-        self.det_pts: dict[str, np.ndarray] = {}
-        self.counts = dict.fromkeys(("planning", "collision", "occupancy", "camera_mask", "future_occupancy",
-                                     "detection", "map"), 0)
-
-    def add(self, sample: ShardSample, packed: PackedBatch, out: ModelOutput, obstacles: Optional[np.ndarray]) -> None:
-        """One sample (batch of one): its packed labels and the model's output on it."""
-        sup, counts, token = sample.supervision, self.counts, sample.meta.token
-        if sup.planning:
-            counts["planning"] += 1
-            counts["collision"] += obstacles is not None
-            self.planning.add(out.waypoints[0].cpu().numpy(), packed.ego_future[0].numpy(),
-                              packed.ego_future_mask[0].numpy(), obstacles)
-        if sup.occupancy:
-            counts["occupancy"] += 1
-            pred = upsample_labels(out.occupancy[0].cpu().numpy(), self.grid.shape)
-            gt = packed.occ_semantics[0].numpy()
-            self.occ_all.add(pred, gt)
-            if sup.mask_camera:
-                counts["camera_mask"] += 1
-                self.occ_cam.add(pred, gt, packed.mask_camera[0].numpy())
-        if sup.future_occupancy and out.future_occupancy is not None:
-            counts["future_occupancy"] += 1
-            fut = upsample_labels(out.future_occupancy[0].cpu().numpy(), self.grid.shape)
-            self.forecast.add(fut, packed.future_semantics[0].numpy(), packed.future_valid[0].numpy())
-        if sup.detection:
-            counts["detection"] += 1
-            b, ag = out.boxes, sample.agents
-            self.det_pred[token] = DetectionPrediction(b.boxes[0].cpu().numpy(), b.velocity[0].cpu().numpy(),
-                                                       b.labels[0].cpu().numpy(), b.scores[0].cpu().numpy())
-            self.det_gt[token] = DetectionPrediction(ag.boxes, np.nan_to_num(ag.velocity), ag.det_label,
-                                                     np.ones(len(ag.det_label)))
-            self.det_pts[token] = ag.num_lidar_pts
-        if sup.map and sample.map is not None:
-            counts["map"] += 1
-            m = out.map_elements
-            self.map.add(m.polylines[0].cpu().numpy(), m.labels[0].cpu().numpy(), m.scores[0].cpu().numpy(),
-                         sample.map.polylines, sample.map.labels)
-
-    def _detection(self, cfg: EvalConfig) -> Optional[DetectionResult]:
-        """The devkit's detection metrics: against the dataroot's annotations when there is one, else
-        against the shards' boxes."""
-        if not self.det_pred:
-            return None
-        if cfg.dataroot is None:
-            return evaluate_detection_from_arrays(self.det_pred, self.det_gt, self.det_pts)
-        # The devkit prints and draws progress bars while it loads; keep the report clean.
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            return evaluate_detection_with_dataroot(self.det_pred, cfg.dataroot, _version(cfg))
-
-    def report(self, cfg: EvalConfig, step: int, num_samples: int, baselines: Optional[BaselineReport]) -> EvalReport:
-        counts = self.counts
-        return EvalReport(
-            checkpoint=str(cfg.checkpoint), step=step, num_samples=num_samples,
-            planning=self.planning.result() if counts["planning"] else None,
-            occupancy_all=self.occ_all.result() if counts["occupancy"] else None,
-            occupancy_camera=self.occ_cam.result() if counts["camera_mask"] else None,
-            forecasting=self.forecast.result() if counts["future_occupancy"] else None,
-            detection=self._detection(cfg), map=self.map.result() if counts["map"] else None, counts=counts,
-            baselines=baselines)
 
 
 class _Baselines:
@@ -415,19 +377,23 @@ def training_split_source(data: DataSource, split: str = "train") -> Optional[Da
     """The ``split`` shards of the manifest that describes ``data`` (its own manifest, or the one
     beside its first shard), or None when there is no manifest or it has no such split."""
     from model.data.loader import resolve_data_source
-    from shards.manifest import MANIFEST_JSON, ShardManifest
 
+    file = _manifest_file(data)
+    if file is None or split not in {s.name for s in ShardManifest.load(file).splits}:
+        return None
+    return resolve_data_source(None, str(file), split)
+
+
+def _manifest_file(data: DataSource) -> Optional[Path]:
+    """The manifest that describes ``data``: its own manifest, or the one beside its first shard."""
     given = Path(data.description)
     candidates = [given] if given.suffix == ".json" or given.is_dir() else []
     if data.urls and "://" not in data.urls[0]:
         candidates.append(Path(data.urls[0]).parent / MANIFEST_JSON)
     for path in candidates:
         file = path / MANIFEST_JSON if path.is_dir() else path
-        if not file.is_file():
-            continue
-        if split not in {s.name for s in ShardManifest.load(file).splits}:
-            return None
-        return resolve_data_source(None, str(file), split)
+        if file.is_file():
+            return file
     return None
 
 
@@ -527,47 +493,102 @@ def _not_above(model: Optional[float], prior: Optional[float], lower_is_better: 
     return model >= prior if lower_is_better else model <= prior
 
 
+_NOT_USING = "  << not using its cameras"
+
+
+def _ablation_rows(report: EvalReport) -> tuple[tuple[str, PassMetrics], ...]:
+    """The ablated passes that ran, by their table name."""
+    a = report.ablations
+    if a is None:
+        return ()
+    return ((("swapped images", a.swapped),) if a.swapped is not None else ()) + (("blank images", a.blank),)
+
+
+def _occupancy_line(label: str, occ: OccupancyResult, flag: str = "") -> str:
+    return f"{label:<28}mIoU {_f(occ.miou, 100.0):>6} %   IoU {_f(occ.iou, 100.0):>6} %" + flag
+
+
+def _gain(x: Optional[float], scale: float = 100.0) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x * scale:+.2f}"
+
+
+_GAIN_COLUMNS = ("occ IoU", "occ mIoU", "fc IoU", "fc mIoU", "det mAP", "plan L2")
+
+
+def _camera_gain_rows(a: AblationReport) -> list[str]:
+    """The block that says what the cameras gave: the model minus each ablation, in points (plan L2
+    in metres, the ablation minus the model), and the verdict on the swapped images."""
+    lines = [f"{'what the cameras gave':<28}" + "".join(f"{c:>10}" for c in _GAIN_COLUMNS),
+             "  (model minus ablation, points; plan L2: ablation minus model, m; positive = the cameras helped)"]
+    for name, g in (("swapped images", a.swapped_gain), ("blank images", a.blank_gain)):
+        if g is None:
+            lines.append(f"  {name:<26}not run: {a.donors.missing}")
+            continue
+        values = (_gain(g.occupancy_iou), _gain(g.occupancy_miou), _gain(g.forecast_iou_mean),
+                  _gain(g.forecast_miou_mean), _gain(g.detection_map), _gain(g.plan_l2_prefix_mean_avg, 1.0))
+        lines.append(f"  {name:<26}" + "".join(f"{v:>10}" for v in values))
+    if a.not_using_cameras:
+        lines.append(f"  {_NOT_USING.strip()}: swapped images within {CAMERA_GAIN_THRESHOLD * 100:.1f} "
+                     "points of the real ones (occupancy IoU and mIoU)")
+    return lines
+
+
 def format_table(report: EvalReport) -> str:
     """A plain-text table of the headline numbers (percent for rates, IoUs and APs; metres for L2),
-    with the input-free baselines under each model row; a model row that does not beat its prior
-    (IoU or mIoU; forecast mean IoU or mIoU; plan L2 prefix_mean avg) is marked."""
+    with the camera ablation's rows (swapped images, blank images) under each model row, then the
+    input-free baselines; a model row that does not beat its prior (IoU or mIoU; forecast mean IoU
+    or mIoU; plan L2 prefix_mean avg) is marked, and so is a model that does not use its cameras.
+    The last block says what the cameras gave (:class:`model.eval.ablation.CameraGain`)."""
     b = report.baselines
+    ablated = _ablation_rows(report)
+    not_using = report.ablations is not None and bool(report.ablations.not_using_cameras)
     lines = [f"checkpoint {report.checkpoint} (step {report.step}), {report.num_samples} samples"]
     if b is not None:
         lines.append(f"baselines fitted on {b.num_train_occupancy} occupancy / {b.num_train_planning} planning "
                      f"training samples ({b.source})")
+    if report.ablations is not None and report.ablations.donors.source:
+        lines.append(f"swapped images from another scene of the {report.ablations.donors.source}")
     p = report.planning
     if p is not None:
         mean = b.plan_command_mean if b is not None else None
         below = mean is not None and _not_above(p.l2_prefix_mean["avg"], mean.l2_prefix_mean["avg"], True)
         lines += _section("planning", _PLAN_COLUMNS, _plan_rows, p, below,
-                          (("prior: per-command mean trajectory", mean),
-                           ("constant velocity (uses ego state)", b.plan_constant_velocity if b is not None else None)))
-    for label, occ, prior in (("occupancy (all voxels)", report.occupancy_all,
-                               b.occupancy_prior_all if b is not None else None),
-                              ("occupancy (mask_camera)", report.occupancy_camera,
-                               b.occupancy_prior_camera if b is not None else None)):
+                          tuple((name, m.planning) for name, m in ablated)
+                          + (("prior: per-command mean trajectory", mean),
+                             ("constant velocity (uses ego state)", b.plan_constant_velocity if b is not None else None)))
+    for label, field, occ, prior in (("occupancy (all voxels)", "occupancy_all", report.occupancy_all,
+                                      b.occupancy_prior_all if b is not None else None),
+                                     ("occupancy (mask_camera)", "occupancy_camera", report.occupancy_camera,
+                                      b.occupancy_prior_camera if b is not None else None)):
         if occ is not None:
             below = prior is not None and (_not_above(occ.iou, prior.iou) or _not_above(occ.miou, prior.miou))
-            lines.append(f"{label:<28}mIoU {_f(occ.miou, 100.0):>6} %   IoU {_f(occ.iou, 100.0):>6} %"
-                         + (_BELOW if below else ""))
+            lines.append(_occupancy_line(label, occ, _BELOW if below else ""))
+            for name, m in ablated:
+                if getattr(m, field) is not None:
+                    flag = _NOT_USING if not_using and name == "swapped images" and field == "occupancy_all" else ""
+                    lines.append(_occupancy_line(f"  {name}", getattr(m, field), flag))
             if prior is not None:
-                lines.append(f"  {'prior: per-voxel class':<26}mIoU {_f(prior.miou, 100.0):>6} %   "
-                             f"IoU {_f(prior.iou, 100.0):>6} %")
+                lines.append(_occupancy_line("  prior: per-voxel class", prior))
     fc = report.forecasting
     if fc is not None:
         prior = b.forecast_prior if b is not None else None
         below = prior is not None and (_not_above(fc.iou["mean"], prior.iou["mean"])
                                        or _not_above(fc.miou["mean"], prior.miou["mean"]))
         lines += _section("4D forecasting", _FORECAST_COLUMNS, _forecast_rows, fc, below,
-                          (("prior: per-voxel class", prior),
-                           ("Copy&Paste of the present labels (oracle)",
-                            b.forecast_copy_paste if b is not None else None)))
+                          tuple((name, m.forecasting) for name, m in ablated)
+                          + (("prior: per-voxel class", prior),
+                             ("Copy&Paste of the present labels (oracle)",
+                              b.forecast_copy_paste if b is not None else None)))
     d = report.detection
     if d is not None:
         lines.append(f"{'detection (' + d.gt_source + ' GT)':<28}mAP {_f(d.map, 100.0)} %   NDS {_f(d.nds, 100.0)} %")
+        lines += [f"  {name:<26}mAP {_f(m.detection.map, 100.0)} %   NDS {_f(m.detection.nds, 100.0)} %"
+                  for name, m in ablated if m.detection is not None]
     m = report.map
     if m is not None:
         lines.append(f"{'map AP (Chamfer)':<28}" + "  ".join(f"{c} {_f(v, 100.0)}" for c, v in m.class_ap.items())
                      + f"   mAP {_f(m.map, 100.0)} %")
+        lines += [f"  {name:<26}mAP {_f(a.map.map, 100.0)} %" for name, a in ablated if a.map is not None]
+    if report.ablations is not None:
+        lines += _camera_gain_rows(report.ablations)
     return "\n".join(lines)
