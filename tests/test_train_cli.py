@@ -153,9 +153,124 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
             assert line in res.output
     pictures = sorted((tmp_path / "eval_pictures").glob("*.png")) if with_dataroot else []
     assert len(pictures) == (2 if with_dataroot else 0)
+    # the camera ablation, on by default: both ablated passes scored like the model, on the same samples
+    abl = doc["ablations"]
+    assert abl["donors"]["source"] == "evaluated split"
+    scenes = sorted({sh_scene for sp in manifest["splits"].values() for sh in sp["shards"] for sh_scene in sh["scenes"]})
+    assert abl["donors"]["scenes"] == {s: scenes[(i + 1) % len(scenes)] for i, s in enumerate(scenes)}
+    for name in ("swapped_images", "blank_images"):
+        assert set(abl[name]) == {"counts", "planning", "occupancy", "forecasting", "detection", "map"}
+        assert abl[name]["counts"] == doc["counts"]
+        assert abl[name]["occupancy"]["all"]["num_voxels"] == doc["occupancy"]["all"]["num_voxels"]
+        assert abl[name]["detection"]["gt_source"] == doc["detection"]["gt_source"]
+        gain = abl["camera_gain"][name]
+        assert gain["occupancy"]["all"]["iou"] == pytest.approx(
+            doc["occupancy"]["all"]["iou"] - abl[name]["occupancy"]["all"]["iou"])
+        ablated_l2, model_l2 = abl[name]["planning"]["l2"]["prefix_mean"]["avg"], doc["planning"]["l2"]["prefix_mean"]["avg"]
+        if ablated_l2 is None or model_l2 is None:       # no sample reaches 2 s / 3 s on these short scenes
+            assert gain["plan_l2_prefix_mean_avg"] is None
+        else:                                            # the sign: positive when the cameras helped
+            assert gain["plan_l2_prefix_mean_avg"] == pytest.approx(ablated_l2 - model_l2)
+    assert isinstance(abl["not_using_cameras"], bool)
+    lines = res.output.splitlines()
+    occ = next(i for i, x in enumerate(lines) if x.startswith("occupancy (all voxels)"))
+    assert lines[occ + 1].lstrip().startswith("swapped images") and lines[occ + 2].lstrip().startswith("blank images")
+    assert "what the cameras gave" in res.output
+    assert ("not using its cameras" in res.output) == abl["not_using_cameras"]
 
 
 def test_coarse_predictions_are_compared_at_label_resolution():
     pred = np.arange(8).reshape(2, 2, 2)
     up = upsample_labels(pred, (4, 4, 2))
     assert up.shape == (4, 4, 2) and np.array_equal(up[2:, :2, 1], np.full((2, 2), pred[1, 0, 1]))
+
+
+def _eval(trained: Path, out: Path, *args: str):
+    res = runner.invoke(eval_app, ["--checkpoint", str(trained / "checkpoints" / "step-00000003.pt"), "--out", str(out),
+                                   "--no-progress", "--device", "cpu", *args])
+    assert res.exit_code == 0, res.output
+    return res, json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_no_ablation_leaves_the_ablation_out(trained, shard_dir, tmp_path):
+    res, doc = _eval(trained, tmp_path / "m.json", "--manifest", str(shard_dir), "--max-samples", "2",
+                     "--no-ablation")
+    assert doc["ablations"] is None and doc["occupancy"]["all"] is not None
+    assert "swapped images" not in res.output and "blank images" not in res.output
+    assert "what the cameras gave" not in res.output
+
+
+def _resplit(shard_dir: Path, folder: Path, splits: dict[str, list[str]]) -> Path:
+    """The same shards under a manifest whose splits are ``{split: [shard names]}``."""
+    folder.mkdir()
+    doc = json.loads((shard_dir / "manifest.json").read_text())
+    shards = {sh["name"]: sh for sp in doc["splits"].values() for sh in sp["shards"]}
+    for name in shards:
+        (folder / name).symlink_to(shard_dir / name)
+    doc["splits"] = {split: {"num_scenes": len({s for n in names for s in shards[n]["scenes"]}),
+                             "shards": [shards[n] for n in names], "problems": []}
+                     for split, names in splits.items()}
+    (folder / "manifest.json").write_text(json.dumps(doc))
+    return folder / "manifest.json"
+
+
+@pytest.mark.slow
+def test_a_single_scene_split_takes_its_donors_from_the_training_split(trained, shard_dir, tmp_path):
+    # all-000002.tar holds one scene (synth-0004); the other two shards hold the four others
+    manifest = _resplit(shard_dir, tmp_path / "split", {"val": ["all-000002.tar"],
+                                                         "train": ["all-000000.tar", "all-000001.tar"]})
+    res, doc = _eval(trained, tmp_path / "m.json", "--manifest", str(manifest), "--split", "val",
+                     "--max-samples", "2")
+    donors = doc["ablations"]["donors"]
+    assert donors["source"] == "training split" and donors["scenes"] == {"synth-0004": "synth-0000"}
+    assert doc["ablations"]["swapped_images"]["counts"] == doc["counts"]
+    assert "swapped images from another scene of the training split" in res.output
+    # the same without baselines: the donors still come from the training split
+    _, doc = _eval(trained, tmp_path / "n.json", "--manifest", str(manifest), "--split", "val", "--max-samples", "1",
+                   "--no-baselines")
+    assert doc["baselines"] is None and doc["ablations"]["donors"]["scenes"] == {"synth-0004": "synth-0000"}
+    # no other scene anywhere: said so in the report and the table, and the blank pass still runs
+    alone = _resplit(shard_dir, tmp_path / "alone", {"val": ["all-000002.tar"], "train": ["all-000002.tar"]})
+    res, doc = _eval(trained, tmp_path / "o.json", "--manifest", str(alone), "--split", "val", "--max-samples", "1")
+    abl = doc["ablations"]
+    assert abl["swapped_images"] is None and abl["camera_gain"]["swapped_images"] is None
+    assert "one scene" in abl["donors"]["missing"] and abl["blank_images"]["counts"] == doc["counts"]
+    assert f"swapped images            not run: {abl['donors']['missing']}" in res.output
+
+
+@pytest.mark.slow
+def test_swapped_and_blank_images_change_the_prediction(trained, shard_dir):
+    import torch
+
+    from model.config import config_from_dict
+    from model.data.packed import pack_samples
+    from model.eval.ablation import blank_images, swap_images
+    from model.nn.gaussianad import build_model
+    from model.train.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(trained / "checkpoints" / "step-00000003.pt")
+    cfg = config_from_dict(ck.config["model"])
+    model = build_model(cfg)
+    model.load_state_dict(ck.model)
+    model.eval()
+    size = tuple(cfg.model.image_size)
+    samples = list(islice(open_shards(train_data.shard_paths(shard_dir)), 8))
+    donor = next(s for s in samples if s.meta.scene != samples[0].meta.scene)
+    changed = []
+    with torch.no_grad():
+        for sample in samples[:2]:
+            packed = pack_samples([sample], size, None, grid=cfg.model.label_grid)
+            swapped = swap_images(packed, sample, donor.jpeg, size, True)
+            # only the pixels change: calibration, projections, ego state and labels stay the sample's own
+            assert not torch.equal(swapped.images, packed.images)
+            for name in ("img_from_ego", "intrinsics", "ego_from_cam", "occ_semantics", "ego_future", "command"):
+                assert torch.equal(getattr(swapped, name), getattr(packed, name)), name
+            batch = packed.to("cpu")
+            blank = blank_images(batch)
+            assert torch.count_nonzero(blank.images) == 0 and torch.count_nonzero(batch.images) > 0
+            real = model(batch).occ_log_probs
+            changed.append((real - model(swapped.to("cpu")).occ_log_probs).abs().max().item())
+            assert not torch.equal(real, model(blank).occ_log_probs)
+    # the trained checkpoint reads its images: another scene's move its occupancy probabilities
+    assert min(changed) > 1e-4
