@@ -10,6 +10,13 @@ The run trains once for the largest step count and saves a checkpoint at every s
 for; each is evaluated on the val split (held-out scenes), so the earlier points are checkpoints
 of one run part-way through its schedule, and the last is the full budget.
 
+Each curve line also carries the camera ablation of that evaluation (``ablations``: the swapped-
+and blank-images headline numbers and what the cameras gave, see ``model/eval/ablation.py``), the
+per-class occupancy IoU of the model and of the prior (``per_class_iou``), and, unless
+``--no-fit-check``, a **fit check**: the same checkpoint evaluated on its own training scenes
+(``fit_check``: the non-ground classes' IoU, every class but ids 11-14, and detection mAP, beside the
+prior on the same samples), so that underfitting shows apart from generalisation.
+
     .venv/bin/python bench/learning.py --seed 1 --train-seed 0 --steps 150,300,600
     .venv/bin/python bench/learning.py --work /tmp/learn --reuse-data --steps 600 model.num_gaussians=4096
 
@@ -29,6 +36,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from datatools.classes import OCC_CLASSES
 
 _BIN = Path(sys.executable).parent
 
@@ -98,6 +107,49 @@ def _baselines(doc: dict) -> dict | None:
             "plan_constant_velocity_uses_ego_state": _plan(b["planning"]["constant_velocity_uses_ego_state"])}
 
 
+_GROUND_IDS = (11, 12, 13, 14)
+"""driveable_surface, other_flat, sidewalk, terrain: left out of the fit check's per-class IoU."""
+_NON_GROUND = tuple(OCC_CLASSES[i] for i in range(1, 17) if i not in _GROUND_IDS)
+
+
+def _per_class(occ: dict | None, names: tuple[str, ...] | None = None) -> dict | None:
+    """Class name -> IoU (rounded; null where the class is in neither truth nor prediction)."""
+    if not occ:
+        return None
+    return {k: _num(v) for k, v in occ["per_class"].items() if names is None or k in names}
+
+
+def _prior_occupancy(doc: dict) -> dict | None:
+    b = doc.get("baselines")
+    return b["occupancy"]["prior"]["all"] if b else None
+
+
+def _ablation_headline(doc: dict) -> dict | None:
+    """The swapped- and blank-images headline numbers and what the cameras gave (model minus ablation)."""
+    a = doc.get("ablations")
+    if not a:
+        return None
+    out = {"not_using_cameras": a["not_using_cameras"], "donors": a["donors"]["source"]}
+    for name in ("swapped_images", "blank_images"):
+        run, gain = a[name], a["camera_gain"][name]
+        out[name] = None if run is None else {**_headline(run), "detection_map": _num((run.get("detection") or {}).get("mAP"))}
+        out[f"camera_gain_{name}"] = None if gain is None else {
+            "occupancy_iou": _num(gain["occupancy"]["all"]["iou"]), "occupancy_miou": _num(gain["occupancy"]["all"]["miou"]),
+            "forecast_iou_mean": _num(gain["forecasting"]["iou_mean"]), "detection_map": _num(gain["detection_map"]),
+            "plan_l2_prefix_mean_avg": _num(gain["plan_l2_prefix_mean_avg"])}
+    return out
+
+
+def _fit_check(doc: dict) -> dict:
+    """The evaluation on the training scenes: non-ground per-class IoU and detection mAP, model and prior."""
+    occ = (doc.get("occupancy") or {}).get("all")
+    return {"train_samples": doc["num_samples"],
+            "model": {"occupancy_iou_non_ground": _per_class(occ, _NON_GROUND),
+                      "detection_map": _num((doc.get("detection") or {}).get("mAP"))},
+            "prior": {"occupancy_iou_non_ground": _per_class(_prior_occupancy(doc), _NON_GROUND),
+                      "detection_map": None}}
+
+
 def _beats(model: dict, base: dict | None) -> dict | None:
     if base is None:
         return None
@@ -123,6 +175,8 @@ def main() -> None:
     ap.add_argument("--config", default="tiny", help="model preset")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one, removed)")
     ap.add_argument("--reuse-data", action="store_true", help="keep the dataroot, labels and shards of --work")
+    ap.add_argument("--fit-check", action=argparse.BooleanOptionalAction, default=True,
+                    help="also evaluate each checkpoint on its own training scenes (non-ground IoU, mAP)")
     ap.add_argument("overrides", nargs="*", help="group.key=value passed to gaussianad-train")
     args = ap.parse_args()
     if args.scenes < 6 or not 1 <= args.val_scenes < args.scenes:
@@ -178,9 +232,19 @@ def main() -> None:
             doc = json.loads(out.read_text())
             model = _headline(doc)
             base = _baselines(doc)
+            fit = None
+            if args.fit_check:
+                fit_out = work / "eval" / f"step-{step:08d}-train.json"
+                fit_ev = _run("eval-train", [_tool("gaussianad-eval"), "--checkpoint", str(ck), "--manifest",
+                                             str(shards), "--split", "train", "--out", str(fit_out), "--no-progress",
+                                             "--no-ablation"], log)
+                fit = {**_fit_check(json.loads(fit_out.read_text())), "eval_wall_s": fit_ev["wall_s"]}
             seen = [r for r in records if r.get("step", 0) <= step and "loss" in r]
             _emit({**common, "stage": "curve", "step": step, "val_samples": doc["num_samples"], "model": model,
                    "baselines": base, "beats_baseline": _beats(model, base),
+                   "per_class_iou": {"model": _per_class((doc.get("occupancy") or {}).get("all")),
+                                     "prior": _per_class(_prior_occupancy(doc))},
+                   "ablations": _ablation_headline(doc), "fit_check": fit,
                    "train_loss": _num(seen[-1]["loss"]) if seen else None,
                    "train_wall_s_total": timing["wall_s"], "train_cpu_s_total": timing["cpu_s"],
                    "train_loop_s_at_step": _num(seen[-1].get("time_s")) if seen else None,
