@@ -113,10 +113,10 @@ _NON_GROUND = tuple(OCC_CLASSES[i] for i in range(1, 17) if i not in _GROUND_IDS
 
 
 def _per_class(occ: dict | None, names: tuple[str, ...] | None = None) -> dict | None:
-    """Class name -> IoU (rounded; null where the class is in neither truth nor prediction)."""
+    """Class name -> IoU (rounded), over the classes in the truth or the prediction."""
     if not occ:
         return None
-    return {k: _num(v) for k, v in occ["per_class"].items() if names is None or k in names}
+    return {k: _num(v) for k, v in occ["per_class"].items() if v is not None and (names is None or k in names)}
 
 
 def _prior_occupancy(doc: dict) -> dict | None:
