@@ -477,7 +477,7 @@ def _forecast_rows(fc: ForecastResult, name: str, flag: str = "") -> list[str]:
 def _section(title: str, columns: tuple[str, ...], rows: Callable[..., list[str]], model: Any, below: bool,
              baselines: tuple[tuple[str, Any], ...]) -> list[str]:
     """A per-horizon block: the header, the model's rows (marked when ``below`` its prior), then
-    each baseline that has a result."""
+    each further ``(name, result)`` that has a result: the camera ablations, then the baselines."""
     lines = [f"{title:<28}" + "".join(f"{c:>8}" for c in columns)]
     lines += rows(model, "model", _BELOW if below else "")
     for name, result in baselines:
