@@ -30,6 +30,7 @@ from model.nn.occupancy import NUM_OCC_CHANNELS, occupancy_log_probs
 _GATES = {
     "occupancy": ("occupancy", "occupancy_lovasz", "occupancy_aux"),
     "detection": ("detection_cls", "detection_box", "detection_tokens"),
+    "camera_depth": ("depth", "depth_semantics"),
     "map": ("map_cls", "map_points"),
     "motion": ("motion", "motion_cls"),
     "planning": ("planning",),
@@ -46,7 +47,8 @@ def run():
                                 "model.grid.voxel_size": "2,2,2", "model.image_size": "64,96",
                                 "loss.flow_weight": "0.1", "loss.future_lovasz_weight": "0.5",
                                 "model.lifter.enabled": "true", "loss.occ_aux_weight": "0.5",
-                                "model.heads.det_queries_from_tokens": "true", "loss.det_token_weight": "1"})
+                                "model.heads.det_queries_from_tokens": "true", "loss.det_token_weight": "1",
+                                "loss.depth_weight": "1", "loss.depth_semantic_weight": "1"})
     torch.manual_seed(0)
     model = build_model(cfg).train()
     batch = make_synthetic_batch(cfg, batch_size=2, seed=7)

@@ -12,6 +12,7 @@ term                   what                                                    c
 occupancy              weighted CE on the current occupancy                    ``occupancy``
 occupancy_lovasz       Lovász-softmax on it                                    ``occupancy``
 occupancy_aux          both on the lifted start and every block but the last   ``occupancy``
+depth / _semantics     the lifter's depth bins / classes against LiDAR points  ``camera_depth`` (a lifter)
 detection_cls / _box   focal / L1 after Hungarian matching                     ``detection`` (box: >0 boxes)
 detection_tokens       focal on the BEV tokens' class heatmap (two-stage)      ``detection``
 map_cls / map_points   focal / permutation-invariant L1                        ``map``
@@ -41,6 +42,7 @@ from torch import Tensor
 from datatools.errors import DataError
 from model.config import GaussianADConfig
 from model.data.batch import Batch
+from model.losses.depth_loss import cell_targets, depth_losses
 from model.losses.detection_loss import (
     BoxMatch,
     detection_loss_sample,
@@ -55,6 +57,7 @@ from model.losses.occupancy_loss import occupancy_loss
 from model.losses.planning_loss import planning_loss_sample
 from model.nn.future import planned_in_true_current
 from model.nn.gaussians import GaussianSet
+from model.nn.lifter import depth_bin_edges
 from model.nn.occupancy import occupancy_log_probs
 from model.nn.output import ModelOutput
 from model.nn.splat import splat_gaussians
@@ -150,6 +153,25 @@ def _auxiliary_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
             if bool(occ.has[j]):
                 per_sample[j].append(occ.ce[j] + (occ.lovasz[j] if lc.occ_lovasz_weight else 0.0))
     values["occupancy_aux"] = [torch.stack(v).mean() for v in per_sample if v]
+    return values
+
+
+def _camera_depth(x: _Inputs, active: frozenset[str]) -> _Values:
+    """The lifter's per-cell depth bins and classes against each cell's nearest LiDAR point."""
+    batch, lift = x.batch, x.output.lift
+    values: _Values = {"depth": [], "depth_semantics": []}
+    if lift is None:
+        return values
+    cams, _, h, w = lift.depth_logits.shape[1:]
+    edges = depth_bin_edges(x.cfg.model.lifter, lift.depth_logits.device)
+    for i in torch.nonzero(batch.supervision.camera_depth, as_tuple=False)[:, 0].tolist():
+        targets = cell_targets(batch.depth_points[i], batch.depth_camera[i], batch.depth_semantics[i], (h, w),
+                               lift.stride, cams, edges)
+        depth, sem = depth_losses(lift.depth_logits[i], lift.semantic_logits[i], targets)
+        if depth is not None:
+            values["depth"].append(depth)
+        if sem is not None:
+            values["depth_semantics"].append(sem)
     return values
 
 
@@ -309,6 +331,8 @@ LOSS_TERMS: tuple[TermSpec, ...] = (
     TermSpec("occupancy", "occ_weight", "occupancy", _current_occupancy),
     TermSpec("occupancy_lovasz", "occ_lovasz_weight", "occupancy", _current_occupancy),
     TermSpec("occupancy_aux", "occ_aux_weight", "occupancy", _auxiliary_occupancy),
+    TermSpec("depth", "depth_weight", "camera_depth", _camera_depth),
+    TermSpec("depth_semantics", "depth_semantic_weight", "camera_depth", _camera_depth),
     TermSpec("detection_cls", "det_cls_weight", "detection", _detection_and_motion),
     TermSpec("detection_box", "det_box_weight", "detection", _detection_and_motion),
     TermSpec("detection_tokens", "det_token_weight", "detection", _detection_and_motion),
