@@ -78,6 +78,10 @@ class DepthLifter(nn.Module):
         self.cfg, self.grid = cfg, grid
         self.scale_min, self.scale_max = scale_min, scale_max
         self.num_out = cfg.depth_bins + NUM_SEMANTIC_CLASSES + 3 + 1
+        # Camera-aware (BEVDepth): each cell's ray direction in the ego frame and the camera's height
+        # enter the head, so the ground's depth, a function of the ray's elevation, is there to read
+        # from the start, and one head serves cameras of any pose and focal length.
+        self.ray_embed = nn.Sequential(nn.Linear(4, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
         self.head = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.GroupNorm(min(8, dim), dim),
                                   nn.ReLU(inplace=True), nn.Conv2d(dim, self.num_out, 1))
         self.feature_proj = nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim))
@@ -88,7 +92,9 @@ class DepthLifter(nn.Module):
         b, c = img_from_ego.shape[:2]
         _, d_feat, h, w = feat.shape
         stride = (image_hw[0] / h, image_hw[1] / w)
-        out = self.head(feat).float().reshape(b, c, self.num_out, h, w)
+        rays = _rays(img_from_ego, (h, w), stride)                                      # (B, C, hw, 4)
+        cond = self.ray_embed(rays.to(feat.dtype)).transpose(2, 3).reshape(b * c, d_feat, h, w)
+        out = self.head(feat + cond).float().reshape(b, c, self.num_out, h, w)
         nb = self.cfg.depth_bins
         depth_logits = out[:, :, :nb]
         semantic_logits = out[:, :, nb:nb + NUM_SEMANTIC_CLASSES]
@@ -118,6 +124,19 @@ class DepthLifter(nn.Module):
                          semantics.reshape(b, n, NUM_SEMANTIC_CLASSES), features.reshape(b, n, d_feat))
         return gs, LiftOutput(depth_logits, semantic_logits, depth, stride)
 
+
+
+def _rays(img_from_ego: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> Tensor:
+    """``(B, C, h * w, 4)`` float32: each cell centre's unit ray direction in the ego frame and the
+    camera centre's height (m above the ego origin), the lifter head's camera conditioning."""
+    with full_precision(img_from_ego):
+        ego_from_img = torch.linalg.inv(img_from_ego.float())
+        uv = cell_centres(hw[0], hw[1], stride, img_from_ego.device)
+        pix = torch.cat([uv, torch.ones_like(uv[:, :1])], dim=-1)                      # (M, 3) at unit depth
+        d = torch.einsum("bcij,mj->bcmi", ego_from_img[..., :3, :3], pix)
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        height = ego_from_img[..., 2, 3][..., None, None].expand(*d.shape[:-1], 1)
+        return torch.cat([d, height], dim=-1)
 
 
 def _lift(img_from_ego: Tensor, depth: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> tuple[Tensor, Tensor]:
