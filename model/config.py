@@ -147,6 +147,8 @@ class LifterConfig:
         depth_min / depth_max: metres, the range of the depth bins (linear-increasing).
         depth_bins: number of depth bins.
         init_opacity: opacity of a lifted Gaussian before training (its residual starts at 0).
+        ground_prior_width: > 0 adds to the depth logits a prior centred (in log depth, this
+            standard deviation) where each cell's ray meets the ego frame's ground plane; 0 = none.
     """
 
     enabled: bool = False
@@ -155,6 +157,7 @@ class LifterConfig:
     depth_max: float = 60.0
     depth_bins: int = 48
     init_opacity: float = 0.5
+    ground_prior_width: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -454,6 +457,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append(f"model.lifter.level must index an FPN level (0..{m.fpn.num_levels - 1}), got {lf.level}")
     if not 0 < lf.depth_min < lf.depth_max or lf.depth_bins < 2:
         problems.append("model.lifter needs 0 < depth_min < depth_max and depth_bins >= 2")
+    if lf.ground_prior_width < 0:
+        problems.append("model.lifter.ground_prior_width must be >= 0")
     if not 0 < lf.init_opacity < 1:
         problems.append("model.lifter.init_opacity must lie in (0, 1)")
     if (cfg.loss.depth_weight or cfg.loss.depth_semantic_weight) and not lf.enabled:

@@ -119,3 +119,19 @@ def test_every_block_is_supervised_with_the_auxiliary_occupancy_loss():
     model.eval()
     with torch.no_grad():
         assert model(batch).intermediate == ()                                  # nothing kept outside training
+
+
+def test_the_ground_prior_puts_a_fresh_lifters_ground_cells_on_the_ground():
+    torch.manual_seed(0)
+    cfg = LifterConfig(enabled=True, depth_min=1.0, depth_max=60.0, depth_bins=48, ground_prior_width=0.1)
+    lifter = DepthLifter(16, cfg, DEFAULT_GRID, 0.25, 2.0)
+    with torch.no_grad():
+        lifter.head[-1].weight.zero_()
+        lifter.head[-1].bias.zero_()                                         # the prior alone decides
+    proj = _projection(yaw_deg=0.0, focal=80.0, hw=(64, 96))
+    gs, out = lifter(torch.randn(1, 16, 8, 12), proj, (64, 96))
+    means = gs.means.reshape(8, 12, 3)
+    below = means[5:]                                                          # rows well below the horizon (v = 32)
+    assert torch.allclose(below[..., 2], torch.zeros_like(below[..., 2]), atol=0.25)   # on z = 0 within a bin
+    above = out.depth[0, 0, :3]                                                # rows above the horizon: far (sky)
+    assert bool((above > 50).all())

@@ -14,6 +14,11 @@ the learned residual), its class the cell's semantic logits. The expected depth 
 differentiable, so the occupancy loss reaches the depth head and the backbone on the first step; the
 depth bins can also be supervised directly by LiDAR (:mod:`model.losses.depth_loss`).
 
+With ``ground_prior_width`` the depth logits start from a prior that puts each cell's surface where
+its ray meets the ego frame's ground plane (the ego origin is on the road; a ray above the horizon
+starts at ``depth_max``, beyond the grid): the head then learns how the scene differs from flat
+ground (a car, a facade, a hill) instead of every depth from nothing.
+
 Depth bins are linear-increasing (LID, as BEVDepth / CaDDN): bin ``k`` of ``D`` starts at
 ``d_min + (d_max - d_min) · k (k + 1) / (D (D + 1))``, so near ranges get fine bins.
 Pixel convention: ``(u, v)`` = column, row, pixel centres at integers (``model.data.batch``).
@@ -31,7 +36,7 @@ from model.config import LifterConfig
 from model.nn.gaussians import NUM_SEMANTIC_CLASSES, GaussianSet
 from model.nn.quaternion import full_precision
 
-__all__ = ["DepthLifter", "LiftOutput", "depth_bin_edges", "cell_centres"]
+__all__ = ["DepthLifter", "LiftOutput", "depth_bin_edges", "cell_centres", "ground_prior_logits"]
 
 
 @dataclass(frozen=True)
@@ -92,11 +97,14 @@ class DepthLifter(nn.Module):
         b, c = img_from_ego.shape[:2]
         _, d_feat, h, w = feat.shape
         stride = (image_hw[0] / h, image_hw[1] / w)
-        rays = _rays(img_from_ego, (h, w), stride)                                      # (B, C, hw, 4)
+        rays, ground = _rays(img_from_ego, (h, w), stride)                              # (B, C, hw, 4), (B, C, hw)
         cond = self.ray_embed(rays.to(feat.dtype)).transpose(2, 3).reshape(b * c, d_feat, h, w)
         out = self.head(feat + cond).float().reshape(b, c, self.num_out, h, w)
         nb = self.cfg.depth_bins
         depth_logits = out[:, :, :nb]
+        if self.cfg.ground_prior_width > 0:
+            prior = ground_prior_logits(ground, self.bin_centres, self.cfg.depth_max, self.cfg.ground_prior_width)
+            depth_logits = depth_logits + prior.permute(0, 1, 3, 2).reshape(b, c, nb, h, w)
         semantic_logits = out[:, :, nb:nb + NUM_SEMANTIC_CLASSES]
         scale_res = out[:, :, nb + NUM_SEMANTIC_CLASSES:nb + NUM_SEMANTIC_CLASSES + 3]
         opacity_res = out[:, :, -1]
@@ -126,17 +134,40 @@ class DepthLifter(nn.Module):
 
 
 
-def _rays(img_from_ego: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> Tensor:
-    """``(B, C, h * w, 4)`` float32: each cell centre's unit ray direction in the ego frame and the
-    camera centre's height (m above the ego origin), the lifter head's camera conditioning."""
+def _rays(img_from_ego: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """The cells' rays: the lifter head's camera conditioning and the depth at which each meets the ground.
+
+    Returns:
+        ``rays`` ``(B, C, h * w, 4)`` float32: each cell centre's unit ray direction in the ego frame and
+        the camera centre's height (m above the ego origin); ``ground`` ``(B, C, h * w)`` float32: the
+        depth (m, along the optical axis) at which the ray meets the ego frame's ground plane z = 0,
+        ``inf`` for a ray that does not descend.
+    """
     with full_precision(img_from_ego):
         ego_from_img = torch.linalg.inv(img_from_ego.float())
         uv = cell_centres(hw[0], hw[1], stride, img_from_ego.device)
         pix = torch.cat([uv, torch.ones_like(uv[:, :1])], dim=-1)                      # (M, 3) at unit depth
-        d = torch.einsum("bcij,mj->bcmi", ego_from_img[..., :3, :3], pix)
-        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        height = ego_from_img[..., 2, 3][..., None, None].expand(*d.shape[:-1], 1)
-        return torch.cat([d, height], dim=-1)
+        step = torch.einsum("bcij,mj->bcmi", ego_from_img[..., :3, :3], pix)           # ego metres per unit depth
+        height = ego_from_img[..., 2, 3][..., None].expand(*step.shape[:-1])           # (B, C, M)
+        descent = -step[..., 2]
+        ground = torch.where(descent > 1e-6, height / descent.clamp_min(1e-6), torch.full_like(descent, float("inf")))
+        d = step / step.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        return torch.cat([d, height[..., None]], dim=-1), ground
+
+
+def ground_prior_logits(ground: Tensor, bin_centres: Tensor, depth_max: float, width: float) -> Tensor:
+    """Depth-bin logits that put a cell's surface where its ray meets the ground.
+
+    ``-(log c_k - log g)² / (2 width²)`` for bin centres ``c_k`` and the ground depth ``g`` (clamped to
+    ``depth_max``: a ray above the horizon starts at the far end, beyond the grid, i.e. sky).
+
+    Args:
+        ground: ``(...)`` metres (``inf`` allowed); bin_centres: ``(D,)`` metres; width: in log depth.
+    Returns:
+        ``(..., D)`` float32.
+    """
+    g = ground.clamp(max=depth_max).log()[..., None]
+    return -0.5 * ((bin_centres.log() - g) / width) ** 2
 
 
 def _lift(img_from_ego: Tensor, depth: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> tuple[Tensor, Tensor]:
