@@ -348,19 +348,23 @@ def paper_config() -> GaussianADConfig:
 def tiny_config() -> GaussianADConfig:
     """A CPU-sized model for tests and the demo.
 
-    3,072 Gaussians, 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
+    1,536 learnable Gaussians on the training labels' prior plus 1,440 lifted from the images
+    (:mod:`model.nn.lifter`), 2 blocks, a narrow ResNet-18 (no DCN) with a 3-level FPN, 96x160 images,
     occupancy on a 1 m x 1 m x 0.5 m grid (100x100x16) pooled 2x2x1 from the 0.5 m label grid (the
     road is one 0.5 m layer: a 1 m layer would draw it twice as thick), one history frame,
-    future-scene loss at the 1 s / 2 s / 3 s steps (cross-entropy only). Beyond the paper: half the
-    initial Gaussians and the planner start from the training labels' priors (``init_from_labels``,
-    ``prior_share``; the other half keep the uniform start, free to draw what the prior cannot know)
-    and the planner reads the ego history (``use_ego_history``), which a single frame cannot show.
+    future-scene loss at the 1 s / 2 s / 3 s steps (cross-entropy only). Beyond the paper: the
+    learnable Gaussians and the planner start from the training labels' priors (``init_from_labels``),
+    the lifted Gaussians draw what the prior cannot know (their depth and class learn from LiDAR,
+    ``camera_depth``), every encoder block is supervised, the agent queries start at the BEV tokens
+    (``det_queries_from_tokens``), and the planner reads the ego history (``use_ego_history``), which
+    a single frame cannot show.
     Its trainer defaults are :func:`model.train.train_config.preset_train_config`'s.
     """
     grid = GridSpec(DEFAULT_GRID.range_min, DEFAULT_GRID.range_max, (1.0, 1.0, 0.5))
     model = ModelConfig(
-        image_size=(96, 160), grid=grid, num_gaussians=3072, embed_dim=64,
-        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1, init_from_labels=True, prior_share=0.5,
+        image_size=(96, 160), grid=grid, num_gaussians=1536, embed_dim=64,
+        scale_min=0.25, scale_max=2.0, init_scale=0.8, init_opacity=0.1, init_from_labels=True, prior_share=1.0,
+        lifter=LifterConfig(enabled=True, level=0, ground_prior_width=0.5),
         backbone=BackboneConfig(depth=18, width=32, dcn_stages=(False, False, False, False),
                                 out_indices=(1, 2, 3), frozen_stages=-1, norm_eval=False),
         fpn=FPNConfig(channels=64, num_levels=3),
@@ -370,7 +374,7 @@ def tiny_config() -> GaussianADConfig:
         splat=SplatConfig(cutoff_sigma=3.0, max_radius=3, chunk_pairs=250_000),
         heads=HeadsConfig(neck_voxel_size=1.0, num_agent_queries=32, num_map_queries=16, decoder_layers=1,
                           num_heads=4, num_modes=3, planning_layers=1, use_ego_history=True,
-                          plan_velocity_base=True),
+                          plan_velocity_base=True, det_queries_from_tokens=True),
     )
     # Occupancy losses over every voxel, as the headline metric counts them: trained only inside
     # mask_camera, the refinement drifts unsupervised outside it, where the prior start is all there is
@@ -382,8 +386,15 @@ def tiny_config() -> GaussianADConfig:
     # No Lovász term on the future steps: its sort over every voxel of three more grids made a CPU step
     # 1.5x slower for the same held-out numbers (bench/learning.py, world seed 1, 300 steps: IoU 40.6 %
     # without, 40.4 % with; forecast IoU 42.4 % and 42.2 %; plan L2 1.77 and 1.79 m).
+    # The cameras decide what the prior cannot know: 1,440 Gaussians lifted from the images (one per
+    # stride-8 cell of each camera) at a depth learnt from the keyframe's LiDAR and started on the
+    # ground plane, every block supervised, and agent queries seeded at the BEV tokens that look like
+    # objects; the 1,536 learnable Gaussians all start on the prior (the lifted ones are the free
+    # ones now). On world seed 1 at 300 steps this took the cameras' share (the model against itself
+    # with another scene's images) from +0.1 IoU / +1.2 mIoU points to more (docs/benchmarks.md).
     loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False, occ_class_weights_from_labels=False,
-                      future_lovasz_weight=0.0)
+                      future_lovasz_weight=0.0, occ_aux_weight=1.0, depth_weight=1.0, depth_semantic_weight=1.0,
+                      det_token_weight=1.0)
     return _validated(GaussianADConfig(name="tiny", model=model, loss=loss))
 
 

@@ -62,7 +62,8 @@ def test_output_shapes(tiny_step):
     assert out.boxes.futures.shape == (1, h.num_agent_queries, h.num_modes, h.future_steps, 2)
     torch.testing.assert_close(out.boxes.future_probs.sum(-1), torch.ones(1, h.num_agent_queries))
     assert out.map_elements.polylines.shape == (1, h.num_map_queries, h.map_points, 2)
-    assert out.flow.displacements.shape == (1, cfg.model.num_gaussians, h.future_steps, 3)
+    assert out.flow.displacements.shape == (1, out.gaussians.num, h.future_steps, 3)
+    assert out.gaussians.num >= cfg.model.num_gaussians            # the learnable ones, plus the lifted ones if any
     assert len(out.future_current) == len(out.future_planned) == h.future_steps
     assert out.future_occupancy is None            # training mode does not splat the forecasts
     assert len(out.state.frames) == cfg.model.temporal.history_frames
@@ -101,10 +102,12 @@ def test_eval_outputs_and_pruning(small):
         out = model(batch)
     x, y, z = cfg.model.grid.shape
     assert out.future_occupancy.shape == (2, 6, x, y, z)
-    assert out.gaussians.num == 1024 - 256
-    assert out.state.frames[0].means.shape[1] == 1024          # the temporal state keeps every Gaussian
+    lifted = 6 * (64 // 8) * (96 // 8)                           # one per stride-8 cell of each camera
+    total = 1024 + lifted
+    assert out.gaussians.num == total - int(0.25 * total)
+    assert out.state.frames[0].means.shape[1] == total          # the temporal state keeps every Gaussian
     full = model.initial_gaussians(2)
-    assert full.num == 1024
+    assert full.num == 1024                                      # the learnable ones
     conf = semantic_confidence(out.gaussians)
     assert torch.isfinite(conf).all()
 

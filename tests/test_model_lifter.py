@@ -92,7 +92,8 @@ def test_cell_targets_take_each_cells_nearest_point():
 @pytest.mark.parametrize("lifter", [False, True])
 def test_the_occupancy_loss_reaches_the_images_and_the_cross_attention_at_the_first_step(lifter):
     torch.manual_seed(0)
-    cfg = build_config("tiny", {"model.lifter.enabled": lifter})
+    off = {} if lifter else {"loss.depth_weight": 0.0, "loss.depth_semantic_weight": 0.0}   # they need a lifter
+    cfg = build_config("tiny", {"model.lifter.enabled": lifter, **off})
     model = build_model(cfg).train()
     batch = make_synthetic_batch(cfg, batch_size=1, seed=0)
     losses = compute_losses(model(batch), batch, cfg)
