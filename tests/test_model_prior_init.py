@@ -109,8 +109,8 @@ def test_a_fresh_training_run_starts_on_the_training_splits_priors(tmp_path):
     model = build_model(cfg)
     placed = _init_from_training_labels(model, run)
     priors = fit_training_priors(open_shards(shards))
-    budget = int(cfg.model.num_gaussians * cfg.model.prior_share)      # tiny: half on the prior, half uniform
-    assert budget < cfg.model.num_gaussians
+    budget = int(cfg.model.num_gaussians * cfg.model.prior_share)
+    assert budget == cfg.model.num_gaussians          # tiny: every learnable Gaussian may go on the prior
     expected = anchors_from_prior(priors.occupancy.labels, cfg.model.label_grid, budget,
                                   cfg.model.scale_min, cfg.model.scale_max)
     assert placed == len(expected.classes) > 0
