@@ -391,7 +391,8 @@ def tiny_config() -> GaussianADConfig:
     # ground plane, every block supervised, and agent queries seeded at the BEV tokens that look like
     # objects; the 1,536 learnable Gaussians all start on the prior (the lifted ones are the free
     # ones now). On world seed 1 at 300 steps this took the cameras' share (the model against itself
-    # with another scene's images) from +0.1 IoU / +1.2 mIoU points to more (docs/benchmarks.md).
+    # with another scene's images) from +0.1 IoU / +1.2 mIoU points to +1.4 / +2.3, and at 600 steps
+    # on the untuned seeds 3 and 4 to +7.2 / +5.9 and +5.0 / +6.9 (docs/benchmarks.md).
     loss = LossConfig(future_loss_steps=(2, 4, 6), use_camera_mask=False, occ_class_weights_from_labels=False,
                       future_lovasz_weight=0.0, occ_aux_weight=1.0, depth_weight=1.0, depth_semantic_weight=1.0,
                       det_token_weight=1.0)
