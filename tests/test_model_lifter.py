@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from datatools.grid import DEFAULT_GRID
+from datatools.synth.cameras import CameraSpec
 from model.config import LifterConfig, build_config
 from model.data.synthetic import make_synthetic_batch
 from model.losses.depth_loss import cell_targets, depth_losses
@@ -21,13 +22,8 @@ pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
 def _projection(yaw_deg: float = 30.0, focal: float = 100.0, hw: tuple[int, int] = (64, 96)) -> torch.Tensor:
     """``(1, 1, 4, 4)`` pixel-from-ego of a camera 1.5 m up looking along ``yaw`` (nuScenes camera axes)."""
-    a = math.radians(yaw_deg)
-    forward = torch.tensor([math.cos(a), math.sin(a), 0.0])
-    right = torch.tensor([math.sin(a), -math.cos(a), 0.0])
-    down = torch.tensor([0.0, 0.0, -1.0])
-    ego_from_cam = torch.eye(4)
-    ego_from_cam[:3, :3] = torch.stack([right, down, forward], dim=1)
-    ego_from_cam[:3, 3] = torch.tensor([1.0, 0.2, 1.5])
+    spec = CameraSpec("CAM_TEST", yaw_deg, (1.0, 0.2, 1.5), focal, (hw[1] / 2, hw[0] / 2), 0)
+    ego_from_cam = torch.tensor(spec.ego_from_cam(), dtype=torch.float32)
     k = torch.eye(4)
     k[0, 0] = k[1, 1] = focal
     k[0, 2], k[1, 2] = hw[1] / 2, hw[0] / 2
