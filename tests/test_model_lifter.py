@@ -15,7 +15,7 @@ from model.data.synthetic import make_synthetic_batch
 from model.losses.depth_loss import cell_targets, depth_losses
 from model.nn.encoder import project_points
 from model.nn.gaussianad import build_model, compute_losses
-from model.nn.lifter import DepthLifter, _lift, cell_centres, depth_bin_edges
+from model.nn.lifter import DepthLifter, _cell_rays, cell_centres, depth_bin_edges
 
 pytestmark = pytest.mark.usefixtures("one_intra_op_thread")
 
@@ -34,7 +34,8 @@ def test_lifted_points_project_back_to_their_cells_at_their_depth():
     img_from_ego = _projection()
     h, w, stride = 4, 6, (16.0, 16.0)
     depth = torch.linspace(2.0, 40.0, h * w)[None, None]
-    means, per_pixel = _lift(img_from_ego, depth, (h, w), stride)
+    rays = _cell_rays(img_from_ego, (h, w), stride)
+    means, per_pixel = rays.points(depth), rays.per_pixel
     uv, z = project_points(means.reshape(1, -1, 3), img_from_ego)
     assert torch.allclose(uv[0, 0], cell_centres(h, w, stride), atol=1e-3)
     assert torch.allclose(z[0, 0], depth[0, 0], atol=1e-4)

@@ -97,26 +97,26 @@ class DepthLifter(nn.Module):
         b, c = img_from_ego.shape[:2]
         _, d_feat, h, w = feat.shape
         stride = (image_hw[0] / h, image_hw[1] / w)
-        rays, ground = _rays(img_from_ego, (h, w), stride)                              # (B, C, hw, 4), (B, C, hw)
-        cond = self.ray_embed(rays.to(feat.dtype)).transpose(2, 3).reshape(b * c, d_feat, h, w)
+        rays = _cell_rays(img_from_ego, (h, w), stride)
+        cond = self.ray_embed(rays.conditioning().to(feat.dtype)).transpose(2, 3).reshape(b * c, d_feat, h, w)
         out = self.head(feat + cond).float().reshape(b, c, self.num_out, h, w)
         nb = self.cfg.depth_bins
         depth_logits = out[:, :, :nb]
         if self.cfg.ground_prior_width > 0:
-            prior = ground_prior_logits(ground, self.bin_centres, self.cfg.depth_max, self.cfg.ground_prior_width)
+            prior = ground_prior_logits(rays.ground_depth(), self.bin_centres, self.cfg.depth_max, self.cfg.ground_prior_width)
             depth_logits = depth_logits + prior.permute(0, 1, 3, 2).reshape(b, c, nb, h, w)
         semantic_logits = out[:, :, nb:nb + NUM_SEMANTIC_CLASSES]
         scale_res = out[:, :, nb + NUM_SEMANTIC_CLASSES:nb + NUM_SEMANTIC_CLASSES + 3]
         opacity_res = out[:, :, -1]
         depth = (torch.softmax(depth_logits, dim=2) * self.bin_centres[None, None, :, None, None]).sum(2)
-        means, per_pixel = _lift(img_from_ego, depth.reshape(b, c, h * w), (h, w), stride)   # (B, C, hw, 3)
+        means = rays.points(depth.reshape(b, c, h * w))                                  # (B, C, hw, 3)
         lo, hi = means.new_tensor(self.grid.range_min), means.new_tensor(self.grid.range_max)
         # A cell whose surface lies outside the grid (the sky, far buildings) draws nothing: its
         # Gaussian is kept (fixed N) but transparent, and its mean is held inside the range so the
         # sparse self-encoding can voxelize it.
         inside = ((means >= lo) & (means < hi)).all(-1).to(means.dtype)
         means = torch.maximum(torch.minimum(means, hi - 1e-3), lo + 1e-3)
-        footprint = 0.5 * depth.reshape(b, c, h * w) * per_pixel * max(stride)
+        footprint = 0.5 * depth.reshape(b, c, h * w) * rays.per_pixel * max(stride)
         span = self.scale_max - self.scale_min
         u = ((footprint - self.scale_min) / span).clamp(1e-3, 1 - 1e-3)
         res = scale_res.reshape(b, c, 3, h * w).transpose(2, 3)
@@ -133,26 +133,50 @@ class DepthLifter(nn.Module):
         return gs, LiftOutput(depth_logits, semantic_logits, depth, stride)
 
 
+@dataclass(frozen=True)
+class _CellRays:
+    """The feature cells' rays of every camera, ego frame (float32).
 
-def _rays(img_from_ego: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> tuple[Tensor, Tensor]:
-    """The cells' rays: the lifter head's camera conditioning and the depth at which each meets the ground.
-
-    Returns:
-        ``rays`` ``(B, C, h * w, 4)`` float32: each cell centre's unit ray direction in the ego frame and
-        the camera centre's height (m above the ego origin); ``ground`` ``(B, C, h * w)`` float32: the
-        depth (m, along the optical axis) at which the ray meets the ego frame's ground plane z = 0,
-        ``inf`` for a ray that does not descend.
+    Attributes:
+        origin: ``(B, C, 1, 3)`` the camera centres, metres.
+        step: ``(B, C, M, 3)`` ego metres per metre of depth along each cell centre's ray (``M = h * w``
+            cells, row-major): the cell's point at depth ``z`` is ``origin + z · step``.
+        per_pixel: ``(B, C, 1)`` metres one pixel spans at unit depth (1 / focal length).
     """
+
+    origin: Tensor
+    step: Tensor
+    per_pixel: Tensor
+
+    def conditioning(self) -> Tensor:
+        """``(B, C, M, 4)``: unit ray directions and the camera's height, the head's camera input."""
+        d = self.step / self.step.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        return torch.cat([d, self.origin[..., 2:].expand(*d.shape[:-1], 1)], dim=-1)
+
+    def ground_depth(self) -> Tensor:
+        """``(B, C, M)`` depth (m, optical axis) at which each ray meets the ego ground plane z = 0,
+        ``inf`` for a ray that does not descend."""
+        descent = -self.step[..., 2]
+        height = self.origin[..., 2].expand_as(descent)
+        return torch.where(descent > 1e-6, height / descent.clamp_min(1e-6), torch.full_like(descent, float("inf")))
+
+    def points(self, depth: Tensor) -> Tensor:
+        """``(B, C, M)`` depths (m) -> ``(B, C, M, 3)`` ego-frame points, float32."""
+        with full_precision(depth):
+            return self.origin + depth.float()[..., None] * self.step
+
+
+def _cell_rays(img_from_ego: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> _CellRays:
+    """The rays of ``hw`` feature cells at ``stride`` pixels, from ``(B, C, 4, 4)`` pixel-from-ego
+    projections (``K`` padded @ ``cam_from_ego``, so ``ego_from_img · (u z, v z, z, 1)`` is the ego point
+    at depth ``z``)."""
     with full_precision(img_from_ego):
-        ego_from_img = torch.linalg.inv(img_from_ego.float())
+        ego_from_img = torch.linalg.inv(img_from_ego.float())                           # (B, C, 4, 4)
         uv = cell_centres(hw[0], hw[1], stride, img_from_ego.device)
         pix = torch.cat([uv, torch.ones_like(uv[:, :1])], dim=-1)                      # (M, 3) at unit depth
-        step = torch.einsum("bcij,mj->bcmi", ego_from_img[..., :3, :3], pix)           # ego metres per unit depth
-        height = ego_from_img[..., 2, 3][..., None].expand(*step.shape[:-1])           # (B, C, M)
-        descent = -step[..., 2]
-        ground = torch.where(descent > 1e-6, height / descent.clamp_min(1e-6), torch.full_like(descent, float("inf")))
-        d = step / step.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        return torch.cat([d, height[..., None]], dim=-1), ground
+        step = torch.einsum("bcij,mj->bcmi", ego_from_img[..., :3, :3], pix)
+        per_pixel = ego_from_img[..., :3, 0].norm(dim=-1, keepdim=True)
+        return _CellRays(ego_from_img[..., None, :3, 3], step, per_pixel)
 
 
 def ground_prior_logits(ground: Tensor, bin_centres: Tensor, depth_max: float, width: float) -> Tensor:
@@ -168,25 +192,3 @@ def ground_prior_logits(ground: Tensor, bin_centres: Tensor, depth_max: float, w
     """
     g = ground.clamp(max=depth_max).log()[..., None]
     return -0.5 * ((bin_centres.log() - g) / width) ** 2
-
-
-def _lift(img_from_ego: Tensor, depth: Tensor, hw: tuple[int, int], stride: tuple[float, float]) -> tuple[Tensor, Tensor]:
-    """Cell centres at their depth, in the ego frame.
-
-    Args:
-        img_from_ego: ``(B, C, 4, 4)`` pixel-from-ego projections (``K`` padded @ ``cam_from_ego``: row 3
-            of the product gives the depth, so ``ego_from_img · (u z, v z, z, 1)`` is the ego point).
-        depth: ``(B, C, h * w)`` metres along the optical axis, cells row-major.
-        hw: ``(h, w)`` feature cells; stride: ``(sy, sx)`` pixels per cell.
-    Returns:
-        ``means`` ``(B, C, h * w, 3)`` float32 metres, ego frame, and ``per_pixel`` ``(B, C, 1)``: the
-        metres one pixel spans at unit depth (1 / focal length), for the cells' footprints.
-    """
-    with full_precision(depth):
-        ego_from_img = torch.linalg.inv(img_from_ego.float())                           # (B, C, 4, 4)
-        uv = cell_centres(hw[0], hw[1], stride, depth.device)                          # (M, 2)
-        z = depth.float()[..., None]                                                   # (B, C, M, 1)
-        homog = torch.cat([uv[None, None] * z, z, torch.ones_like(z)], dim=-1)         # (B, C, M, 4)
-        means = torch.einsum("bcij,bcmj->bcmi", ego_from_img, homog)[..., :3]
-        per_pixel = ego_from_img[..., :3, 0].norm(dim=-1, keepdim=True)                # (B, C, 1)
-        return means, per_pixel
