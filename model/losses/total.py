@@ -34,6 +34,7 @@ sample's ``mask_camera`` flag is True; labels are pooled to the prediction grid 
 from __future__ import annotations
 
 from dataclasses import dataclass, make_dataclass
+from functools import cached_property
 from typing import Any, Callable
 
 import torch
@@ -108,27 +109,27 @@ class _Inputs:
     pool: tuple[int, int, int]
     class_weights: Tensor | None
 
+    @cached_property
+    def occupancy_targets(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The samples with occupancy ``(S,)`` and their labels and valid voxels on the prediction grid,
+        inside ``mask_camera`` where asked; pooled once, read by the current and the auxiliary terms."""
+        lc, batch, sup = self.cfg.loss, self.batch, self.batch.supervision
+        use_cam = sup.mask_camera & lc.use_camera_mask
+        valid = torch.where(use_cam[:, None, None, None], batch.mask_camera, torch.ones_like(batch.mask_camera))
+        labels, pvalid = pool_labels(batch.occ_semantics, valid, self.pool)
+        sel = torch.nonzero(sup.occupancy, as_tuple=False)[:, 0]
+        return sel, labels[sel], pvalid[sel]
+
 
 _Values = dict[str, list[Tensor]]
 """Per-sample values of the terms a group computes, by term name."""
-
-
-def _occupancy_targets(x: _Inputs) -> tuple[Tensor, Tensor, Tensor]:
-    """The samples with occupancy ``(S,)`` and their labels and valid voxels on the prediction grid,
-    inside ``mask_camera`` where asked."""
-    lc, batch, sup = x.cfg.loss, x.batch, x.batch.supervision
-    use_cam = sup.mask_camera & lc.use_camera_mask
-    valid = torch.where(use_cam[:, None, None, None], batch.mask_camera, torch.ones_like(batch.mask_camera))
-    labels, pvalid = pool_labels(batch.occ_semantics, valid, x.pool)
-    sel = torch.nonzero(sup.occupancy, as_tuple=False)[:, 0]
-    return sel, labels[sel], pvalid[sel]
 
 
 def _current_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
     """Cross-entropy and Lovász on the current occupancy, inside ``mask_camera`` where asked."""
     lc = x.cfg.loss
     values: _Values = {"occupancy": [], "occupancy_lovasz": []}
-    sel, labels, pvalid = _occupancy_targets(x)
+    sel, labels, pvalid = x.occupancy_targets
     occ = occupancy_loss(x.output.occ_log_probs[sel], labels, pvalid, x.class_weights, bool(lc.occ_lovasz_weight))
     for i in range(sel.numel()):
         if bool(occ.has[i]):
@@ -144,7 +145,7 @@ def _auxiliary_occupancy(x: _Inputs, active: frozenset[str]) -> _Values:
     values: _Values = {"occupancy_aux": []}
     if not x.output.intermediate:
         return values
-    sel, labels, pvalid = _occupancy_targets(x)
+    sel, labels, pvalid = x.occupancy_targets
     per_sample: list[list[Tensor]] = [[] for _ in range(sel.numel())]
     for stage in x.output.intermediate:
         occ = occupancy_loss(_splat_log_probs(_take(stage, sel), x.cfg), labels, pvalid, x.class_weights,
