@@ -12,7 +12,9 @@ code  meaning
       ends with failures it reports: ``verify`` found a bad shard, ``build-occ`` had a failed
       scene (or, with ``--strict``, any problem), ``build-occ --executor ray`` without Ray
 2     usage error, from click / typer: an unknown option, a value not among the choices (the
-      message lists them), a bad number, a path that does not exist, an unknown override key
+      message lists them), a bad number, a path that does not exist, an unknown override key, a
+      ``--config`` file that is missing, malformed or holds an unknown key, a resume whose
+      configuration differs from its checkpoint's
 3     ``gaussianad-train`` only: training diverged (more non-finite steps than
       ``train.max_nonfinite``)
 ====  =====================================================================================

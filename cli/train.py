@@ -3,15 +3,21 @@
     gaussianad-train --shards 'S/train-{000000..000123}.tar' --config tiny --steps 2000 --out RUN \\
         train.batch_size=2 train.lr=1e-4 model.num_gaussians=8192 loss.occ_weight=2
 
+    gaussianad-train --manifest S --config RUN/config.json --out RUN2     # repeat a run from its record
+    gaussianad-train --manifest S --resume RUN                             # continue it, as it was configured
+    gaussianad-train --config my-run.yaml --print-config                   # the resolved configuration
+
     torchrun --nproc_per_node 8 -m cli.train --manifest S/manifest.json --split train --config paper ...
 
-Overrides are ``group.key=value`` words after the options: ``train.*`` (model.train.train_config.TrainConfig),
-``model.*`` and ``loss.*`` (model.config). An unknown key is an error that lists the valid ones.
+``--config`` is a preset or a JSON / YAML file with ``model``, ``loss`` and ``train`` sections
+(:mod:`model.train.run_config`). Overrides are ``group.key=value`` words after the options, applied on
+top: ``train.*`` (model.train.train_config.TrainConfig), ``model.*`` and ``loss.*`` (model.config). An
+unknown key is an error that lists the valid ones.
 """
 
 from __future__ import annotations
 
-from enum import Enum
+import json
 from pathlib import Path
 from typing import List, Optional
 
@@ -20,12 +26,9 @@ import typer
 from cli.errors import handle_errors
 from cli.overrides import key_values
 from model.config import preset_names
+from model.train.run_config import CONFIG_SUFFIXES, RunConfig
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
-
-
-Preset = Enum("Preset", {name: name for name in preset_names()}, type=str)
-"""``--config``: the presets of :func:`model.config.preset_names` (model.config does not import torch)."""
 
 
 def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
@@ -44,43 +47,84 @@ def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
 
 @app.command()
 def train_command(
-    overrides: Optional[List[str]] = typer.Argument(None, help="group.key=value (train.*, model.*, loss.*)"),
+    overrides: Optional[List[str]] = typer.Argument(None, help="group.key=value (train.*, model.*, loss.*), on top "
+                                                    "of --config"),
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
     manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
     split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
-    config: Preset = typer.Option(Preset.tiny, help="model preset: tiny or paper"),
+    config: Optional[str] = typer.Option(None, help=f"a preset ({', '.join(preset_names())}) or a config file "
+                                         f"({', '.join(CONFIG_SUFFIXES)}) with model, loss and train sections, "
+                                         "e.g. a run's RUN/config.json (default: tiny; with --resume, the run's "
+                                         "RUN/config.json)"),
     steps: Optional[int] = typer.Option(None, help="optimizer steps (same as train.steps=N)"),
-    out: Path = typer.Option(..., help="run folder: metrics.jsonl, checkpoints/, tensorboard/"),
-    resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
-    resume_from: Optional[Path] = typer.Option(None, help="continue from this checkpoint"),
+    out: Optional[Path] = typer.Option(None, help="run folder: metrics.jsonl, checkpoints/, tensorboard/, "
+                                       "config.json (default with --resume: that run's folder)"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this folder from its latest "
+                                          "checkpoint, configured as it recorded (RUN/config.json)"),
+    resume_from: Optional[Path] = typer.Option(None, help="continue from this checkpoint, configured by --config "
+                                               "and the overrides"),
+    print_config: bool = typer.Option(False, "--print-config", help="print the resolved configuration as JSON "
+                                      "(a --config file) and exit without training"),
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
-    """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/ and TensorBoard events."""
-    from model.config import build_config
-    from model.data.loader import resolve_data_source
-    from model.train.distributed import shutdown
-    from model.train.loop import TrainRun, resolve_resume, train
-    from model.train.train_config import build_train_config, preset_train_config
+    """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/, RUN/config.json and TensorBoard events."""
+    from model.train.run_config import resolve_run_config
 
-    if (shards is None) == (manifest is None):
-        raise typer.BadParameter("give exactly one of --shards and --manifest")
+    if resume is not None:
+        out = _resumed_run_folder(resume, out, resume_from)
+        if config is None:
+            config = str(resume / "config.json")
     model_over, train_over = split_overrides(list(overrides or []))
     if steps is not None:
         train_over["train.steps"] = str(steps)
     try:
-        model_cfg = build_config(config.value, model_over)
-        train_cfg = build_train_config(train_over, base=preset_train_config(config.value))
+        run_config = resolve_run_config(config, model_over, train_over)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from None
+        raise typer.BadParameter(str(exc), param_hint="--config" if config else None) from None
+    if print_config:
+        typer.echo(json.dumps(run_config.to_dict(), indent=1))
+        return
+    if out is None:
+        raise typer.BadParameter("name the run folder (--out RUN), or continue one with --resume RUN",
+                                 param_hint="--out")
+    if (shards is None) == (manifest is None):
+        raise typer.BadParameter("give exactly one of --shards and --manifest")
+    _train(run_config, shards, manifest, split, out, resume, resume_from, progress)
+
+
+def _resumed_run_folder(resume: Path, out: Optional[Path], resume_from: Optional[Path]) -> Path:
+    """``--resume RUN``: the run folder it continues in (RUN; ``--out`` may only repeat it)."""
+    if resume_from is not None:
+        raise typer.BadParameter("give --resume RUN or --resume-from CKPT, not both", param_hint="--resume")
+    if not resume.is_dir():
+        raise typer.BadParameter(f"run folder {resume} does not exist", param_hint="--resume")
+    if out is not None and out.resolve() != resume.resolve():
+        raise typer.BadParameter(f"--resume {resume} continues in {resume}, not in --out {out}; to continue into "
+                                 f"another folder, use --resume-from {resume / 'checkpoints' / 'last.pt'} --out {out}",
+                                 param_hint="--out")
+    return resume
+
+
+def _train(run_config: RunConfig, shards: Optional[str], manifest: Optional[Path], split: Optional[str], out: Path,
+           resume: Optional[Path], resume_from: Optional[Path], progress: bool) -> None:
+    """Resolve the shards and the checkpoint, train, and print the summary (rank 0)."""
+    from model.data.loader import resolve_data_source
+    from model.train.distributed import shutdown
+    from model.train.loop import ResumeMismatch, TrainRun, resolve_resume, train
+
     try:
         with handle_errors():
             data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
-                run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
+                run = TrainRun(out=out, model=run_config.model, train=run_config.train, data=data, resume=ckpt,
+                               progress=progress)
             except ValueError as exc:
                 raise typer.BadParameter(str(exc)) from None
-            summary = train(run)
+            try:
+                summary = train(run)
+            except ResumeMismatch as exc:
+                raise typer.BadParameter(str(exc), param_hint="--resume") from None
     finally:
         shutdown()
     if summary.world_size == 1 or __import__("os").environ.get("RANK", "0") == "0":

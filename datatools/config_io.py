@@ -25,7 +25,7 @@ import typing
 from collections.abc import Collection, Mapping
 from typing import Any
 
-__all__ = ["parse_value", "apply_overrides", "to_dict", "from_dict"]
+__all__ = ["parse_value", "apply_overrides", "to_dict", "from_dict", "changed_keys"]
 
 _TRUE = ("true", "1", "yes", "on")
 _FALSE = ("false", "0", "no", "off")
@@ -192,3 +192,20 @@ def from_dict(cls: Any, data: Any, what: str = "config", prefix: str = "") -> An
         else:
             kwargs[name] = parse_value(data[name], hints[name], key, what)
     return cls(**kwargs)
+
+
+def changed_keys(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """Where two configurations differ: ``[(dotted key, old value, new value), ...]`` in field order.
+
+    ``old`` and ``new`` are dataclass trees of the same type, or their :func:`to_dict` forms; a
+    group (a nested dataclass or mapping) is compared field by field, anything else as a whole.
+    ``prefix`` starts every key (``"train"``: ``train.steps``).
+    """
+    old, new = to_dict(old), to_dict(new)
+    if isinstance(old, Mapping) and isinstance(new, Mapping):
+        out: list[tuple[str, Any, Any]] = []
+        for name in list(old) + [n for n in new if n not in old]:
+            key = f"{prefix}.{name}" if prefix else name
+            out += changed_keys(old.get(name), new.get(name), key)
+        return out
+    return [] if old == new else [(prefix, old, new)]

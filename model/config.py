@@ -26,7 +26,7 @@ DCN_IMPLS: tuple[str, ...] = ("auto", "torchvision", "torch")
 __all__ = [
     "BackboneConfig", "FPNConfig", "EncoderConfig", "TemporalConfig", "LifterConfig", "SplatConfig", "HeadsConfig",
     "ModelConfig", "LossConfig", "GaussianADConfig", "tiny_config", "paper_config", "build_config",
-    "preset_names", "config_to_dict", "config_from_dict", "OverrideValue", "DCN_IMPLS",
+    "preset_names", "override_config", "config_to_dict", "config_from_dict", "OverrideValue", "DCN_IMPLS",
 ]
 
 OverrideValue = Union[str, int, float, bool, tuple, list]
@@ -421,9 +421,20 @@ def build_config(name: str, overrides: Mapping[str, OverrideValue] | None = None
     """
     if name not in _PRESETS:
         raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(_PRESETS)}")
+    return override_config(_PRESETS[name](), overrides)
+
+
+def override_config(cfg: GaussianADConfig, overrides: Mapping[str, OverrideValue] | None) -> GaussianADConfig:
+    """``cfg`` with dotted-key overrides applied and validated (:func:`build_config`'s rules; the
+    preset ``name`` stays). A group may be given as a mapping of its fields (``{"loss": {...}}``).
+
+    Raises:
+        ValueError: unknown key (the message lists the valid ones), bad value, or a combination that
+            cannot work.
+    """
     # All fields of one dataclass are applied together: one at a time, a grid's new range with its old
     # voxel (or the other corner) may not be a whole number of voxels although the finished grid is.
-    return _validated(apply_overrides(_PRESETS[name](), overrides, fixed=("name",)))
+    return _validated(apply_overrides(cfg, overrides, fixed=("name",)))
 
 
 def _validated(cfg: GaussianADConfig) -> GaussianADConfig:

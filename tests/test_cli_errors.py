@@ -102,12 +102,10 @@ def test_a_bad_choice_is_a_usage_error_listing_the_choices(tmp_path, app, args, 
 def test_choices_match_the_library():
     from cli.cmd_build_occ import Executor, Export, Mode
     from cli.eval import Device
-    from cli.train import Preset
     from labels.config import MODES
     from labels.executors import EXECUTORS
     from labels.scene_task import EXPORTS
-    from model.config import preset_names
 
     assert tuple(m.value for m in Mode) == MODES and tuple(e.value for e in Executor) == EXECUTORS
-    assert tuple(e.value for e in Export) == EXPORTS and tuple(p.value for p in Preset) == preset_names()
+    assert tuple(e.value for e in Export) == EXPORTS
     assert [d.value for d in Device] == ["auto", "cpu", "cuda"]

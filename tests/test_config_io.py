@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from datatools.config_io import apply_overrides, from_dict, parse_value, to_dict
+from datatools.config_io import apply_overrides, changed_keys, from_dict, parse_value, to_dict
 from model.config import build_config
 from model.train.train_config import build_train_config
 
@@ -74,6 +74,13 @@ def test_dict_round_trip_and_unknown_keys():
     assert from_dict(_Outer, {"inner": {}}) == _Outer()
     with pytest.raises(ValueError, match=r"bogus.*known: a, b"):
         from_dict(_Outer, {"inner": {"bogus": 1}})
+
+
+def test_changed_keys_names_every_field_that_differs_by_its_dotted_key():
+    old = _Outer(flag=True, items=(1,), inner=_Inner(a=2))
+    new = _Outer(flag=True, items=(1, 3), inner=_Inner(a=5))
+    assert changed_keys(old, new) == [("items", [1], [1, 3]), ("inner.a", 2, 5)]
+    assert changed_keys(old, to_dict(old), "cfg") == [] and changed_keys(new, old, "cfg")[1][0] == "cfg.inner.a"
 
 
 def test_model_and_train_configs_share_the_rules():

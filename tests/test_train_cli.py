@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import shutil
 from itertools import islice
 from pathlib import Path
 
 import numpy as np
 import pytest
 import train_data
+from cli_output import unboxed
 from typer.testing import CliRunner
 
 from cli.eval import app as eval_app
@@ -60,14 +62,18 @@ def test_train_writes_metrics_checkpoints_and_tensorboard(trained):
 
 
 @pytest.mark.slow
-def test_resume_continues_to_a_larger_budget(trained, shard_dir):
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--steps", "4", "--out", str(trained), "--resume",
-                                    "--no-progress", *_overrides(), "train.batch_size=1", "train.num_workers=0",
-                                    "train.checkpoint_every=2"])
+def test_resume_continues_an_interrupted_run(trained, shard_dir, tmp_path):
+    # the run as it was after its step-2 checkpoint; --resume takes its configuration from its config.json
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(trained / "checkpoints" / "step-00000002.pt", run / "checkpoints")
+    for name in ("config.json", "metrics.jsonl"):
+        shutil.copy(trained / name, run)
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--resume", str(run), "--no-progress"])
     assert res.exit_code == 0, res.output
-    assert "trained steps 3..4" in res.output
-    steps = [json.loads(line)["step"] for line in (trained / "metrics.jsonl").read_text().splitlines()]
-    assert steps == sorted(set(steps)) and steps[-1] == 4
+    assert "trained steps 2..3" in res.output
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 3
 
 
 def test_bad_overrides_and_inputs_fail_with_a_message(tmp_path, shard_dir):
@@ -82,9 +88,12 @@ def test_bad_overrides_and_inputs_fail_with_a_message(tmp_path, shard_dir):
     assert res.exit_code == 2 and "history_frames=1 needs the previous keyframes" in res.output
     res = runner.invoke(train_app, ["--shards", str(tmp_path / "missing.tar"), "--out", str(tmp_path)])
     assert res.exit_code == 1 and "does not exist" in res.output
-    res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--out", str(tmp_path / "x"),
-                                    "--resume"])
+    (tmp_path / "x").mkdir()
+    res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--resume", str(tmp_path / "x"),
+                                    "--config", "tiny"])
     assert res.exit_code == 1 and "nothing to resume" in res.output
+    res = runner.invoke(train_app, ["--shards", str(shard_dir / "all-000000.tar"), "--resume", str(tmp_path / "y")])
+    assert res.exit_code == 2 and "doesnotexist" in unboxed(res.output)
 
 
 @pytest.mark.slow

@@ -1,3 +1,4 @@
-"""Training: the loop (:mod:`model.train.loop`), the trainer configuration and its presets, the
-learning-rate schedule, checkpoints and the distributed (DDP) setup.
+"""Training: the loop (:mod:`model.train.loop`), the trainer configuration and its presets, a run's
+configuration from a preset or a file (:mod:`model.train.run_config`), the learning-rate schedule,
+checkpoints and the distributed (DDP) setup.
 """

@@ -38,6 +38,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from datatools.config_io import changed_keys
 from datatools.errors import DataError
 from model.config import GaussianADConfig, config_from_dict, config_to_dict
 from model.data.batch import Batch
@@ -77,22 +78,29 @@ from model.train.distributed import (
 from model.train.schedule import CosineSchedule, bounded_warmup
 from model.train.train_config import TrainConfig, train_config_from_dict
 
-__all__ = ["TrainRun", "TrainSummary", "TrainingDiverged", "train", "build_optimizer", "resolve_resume",
-           "stream_config", "parameter_checksum", "LOSS_TERMS", "RESUMABLE_CHANGES"]
+__all__ = ["TrainRun", "TrainSummary", "TrainingDiverged", "ResumeMismatch", "train", "build_optimizer",
+           "resolve_resume", "stream_config", "parameter_checksum", "LOSS_TERMS", "RESUMABLE_CHANGES"]
 
 LOSS_TERMS: tuple[str, ...] = tuple(t.name for t in _TERM_TABLE)
 """The names of :data:`model.losses.total.LOSS_TERMS`, in its order (the log's ``loss/<term>`` keys)."""
 
 RESUMABLE_CHANGES: frozenset[str] = frozenset({
-    "steps", "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "tensorboard", "device",
+    "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "tensorboard", "device",
     "pin_memory", "max_nonfinite"})
-"""Train-config fields a resumed run may change (everything else must equal the checkpoint's)."""
+"""Train-config fields a resumed run may change (everything else must equal the checkpoint's). Not
+``steps``: the learning rate is a cosine over ``steps`` (:mod:`model.train.schedule`), so another
+budget would stretch or cut the schedule the run has followed so far."""
 
 _BAR_TERMS = ("occupancy", "detection_cls", "planning")
 
 
 class TrainingDiverged(RuntimeError):
     """More steps than ``train.max_nonfinite`` had a non-finite loss or gradient."""
+
+
+class ResumeMismatch(ValueError):
+    """A resumed run's configuration differs from its checkpoint's where it may not
+    (:data:`RESUMABLE_CHANGES`); the message names the checkpoint and every field that changed."""
 
 
 @dataclass(frozen=True)
@@ -256,16 +264,20 @@ def _init_from_training_labels(model, run: TrainRun) -> int:
 
 
 def _check_resume(ck: Checkpoint, run: TrainRun) -> None:
+    """Refuse a resume whose configuration is not the checkpoint's (:class:`ResumeMismatch`) or whose
+    shards have another schema (``DataError``)."""
     saved_model = ck.config.get("model")
-    if saved_model is not None and config_from_dict(saved_model) != run.model:
-        raise DataError("the model configuration differs from the checkpoint's; resume with the same "
-                        "--config and model./loss. overrides", ck.path, kind="resume_mismatch")
-    saved = train_config_from_dict(ck.config["train"])
-    changed = [f.name for f in dataclasses.fields(TrainConfig)
-               if getattr(saved, f.name) != getattr(run.train, f.name) and f.name not in RESUMABLE_CHANGES]
+    changed = changed_keys(config_from_dict(saved_model), run.model) if saved_model is not None else []
+    changed += [(key, old, new) for key, old, new in changed_keys(train_config_from_dict(ck.config["train"]),
+                                                                 run.train, "train")
+                if key.split(".", 1)[1] not in RESUMABLE_CHANGES]
     if changed:
-        raise DataError(f"train settings {changed} differ from the checkpoint's (only {sorted(RESUMABLE_CHANGES)} "
-                        "may change on resume)", ck.path, kind="resume_mismatch")
+        what = "; ".join(f"{key} is {new!r}, the checkpoint's {old!r}" for key, old, new in changed)
+        schedule = (" (train.steps sets the learning-rate schedule, a cosine over the run: another value would "
+                    "stretch or cut it)" if any(key == "train.steps" for key, _, _ in changed) else "")
+        raise ResumeMismatch(f"cannot resume from {ck.path}: {what}{schedule}. Only train."
+                             f"{', train.'.join(sorted(RESUMABLE_CHANGES))} may change on resume; resume with the "
+                             "run's own configuration (--resume RUN reads RUN/config.json) or start a new run")
     if ck.schema_version != run.data.schema_version:
         raise DataError(f"checkpoint trained on shard schema {ck.schema_version}, these shards are "
                         f"{run.data.schema_version}", ck.path, kind="resume_mismatch")
@@ -397,6 +409,8 @@ def _train(run: TrainRun, ctx: DistContext) -> TrainSummary:
     out = Path(run.out)
     ck = load_checkpoint(run.resume, map_location="cpu") if run.resume is not None else None
     run = dataclasses.replace(run, model=_class_weighted(run, ck, ctx))
+    if ck is not None:
+        _check_resume(ck, run)
     opt = _build_optimization(run, ctx)
     progress = _resume(ck, run, opt, ctx, out) if ck is not None else _Progress()
     first_step = progress.step
@@ -456,7 +470,6 @@ def _build_optimization(run: TrainRun, ctx: DistContext) -> _Optimization:
 def _resume(ck: Checkpoint, run: TrainRun, opt: _Optimization, ctx: DistContext, out: Path) -> _Progress:
     """Load a checkpoint that matches the run (:func:`_check_resume`) into the model, optimizer,
     scaler and RNGs; the log loses the records written after it."""
-    _check_resume(ck, run)
     opt.model.load_state_dict(ck.model)
     opt.optimizer.load_state_dict(ck.optimizer)
     if opt.use_scaler and ck.scaler:
