@@ -7,8 +7,9 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo_out
-# torch is installed first at a version with a CPU wheel; the project itself only asks torch>=2.1,
-# so users with GPUs keep the CUDA build they have.
+# torch is installed first, by `pip install "$(TORCH_SPEC)"`: whichever build of that version the
+# index serves for the platform (PyPI's Linux x86_64 wheel is a CUDA build). The project itself only
+# asks torch>=2.1: TORCH_SPEC='torch>=2.1' keeps a torch already installed, or name another version.
 TORCH_SPEC ?= torch==2.13.0
 # spconv and torchvision have CPU and CUDA builds: cli/wheels.py picks them from torch.version.cuda,
 # torch.version.hip and the GPU, and prints the choice and its reason (CUDA 12.7+, 13.x, ROCm and GPUs
@@ -57,8 +58,8 @@ demo: $(STAMP)
 	$(DATA) build-occ --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --out $(DEMO_DIR)/labels
 	$(DATA) score --labels $(DEMO_DIR)/labels --truth $(DEMO_DIR)/dataroot/truth
 	@echo "== 3/7 webdataset shards, verified"
-	$(DATA) shard --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --labels $(DEMO_DIR)/labels --out $(DEMO_DIR)/shards --split train --quiet
-	$(DATA) shard --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --labels $(DEMO_DIR)/labels --out $(DEMO_DIR)/shards --split val --quiet
+	$(DATA) shard --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --labels $(DEMO_DIR)/labels --out $(DEMO_DIR)/shards --split train --no-progress
+	$(DATA) shard --dataroot $(DEMO_DIR)/dataroot --version v1.0-synth --labels $(DEMO_DIR)/labels --out $(DEMO_DIR)/shards --split val --no-progress
 	$(DATA) verify $(DEMO_DIR)/shards
 	$(DATA) inspect $(DEMO_DIR)/shards
 	@echo "== 4/7 train the tiny GaussianAD model ($(DEMO_STEPS) steps)"

@@ -207,9 +207,9 @@ def main() -> None:
                 ("build-occ", [dt, "build-occ", "--dataroot", str(data), "--version", version, "--out", str(labels),
                                "--no-progress"]),
                 ("shard-train", [dt, "shard", "--dataroot", str(data), "--version", version, "--labels", str(labels),
-                                 "--out", str(shards), "--split", "train", "--quiet"]),
+                                 "--out", str(shards), "--split", "train", "--no-progress"]),
                 ("shard-val", [dt, "shard", "--dataroot", str(data), "--version", version, "--labels", str(labels),
-                               "--out", str(shards), "--split", "val", "--quiet"]),
+                               "--out", str(shards), "--split", "val", "--no-progress"]),
             ]
             for stage, cmd in stages:
                 _emit({**common, **_run(stage, cmd, log)})

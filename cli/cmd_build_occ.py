@@ -12,7 +12,10 @@ import typer
 from cli.errors import EXIT_DATA, handle_errors
 from cli.overrides import key_values
 from datatools.config_io import apply_overrides
-from labels.config import MODES
+from labels.config import MODES, OccConfig
+
+_OCC = OccConfig()
+"""The generator's defaults, for the help texts."""
 
 Mode = Enum("Mode", {mode: mode for mode in MODES}, type=str)
 """``--mode``: the values of :data:`labels.config.MODES` (a light import, unlike the executors' and the
@@ -57,7 +60,8 @@ def build_occ(
     split: Optional[str] = typer.Option(None, "--split", help="Devkit split (train, val, mini_train, ...) or a key "
                                         "of <version>/splits.json."),
     scenes: Optional[list[str]] = typer.Option(None, "--scenes", help="Scene names (repeat or comma-separate)."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Parallel scene tasks (default: all cores)."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Parallel scene tasks (default: all "
+                                          "cores)."),
     executor: Executor = typer.Option(Executor.process, "--executor", help="process (local pool) or ray."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster to join (default: start a "
                                               "local one)."),
@@ -65,9 +69,12 @@ def build_occ(
                               "Poisson per keyframe)."),
     export: Optional[list[Export]] = typer.Option(None, "--export", help="Extra output format (repeatable)."),
     strict: bool = typer.Option(False, "--strict", help="Exit non-zero when any problem is met."),
-    semantic_max_distance: Optional[float] = typer.Option(None, "--semantic-max-distance",
-                                                          help="Cap (m) of the nearest-labelled-point rule "
-                                                          "(default 1.0); farther voxels are ignore (0)."),
+    semantic_max_distance: Optional[float] = typer.Option(
+        None, "--semantic-max-distance",
+        help=f"Reach (m) of the nearest-labelled-point rule at the ego (default {_OCC.semantic_max_distance}): an "
+        "occupied voxel takes the class of the nearest labelled point within it, plus "
+        f"{_OCC.semantic_reach_per_metre} m per metre of range for the static map (object points keep it); voxels "
+        "no point reaches take their neighbours' class along the surface (semantic_propagate), or 0 without it."),
     keyframe_limit: Optional[int] = typer.Option(None, "--keyframe-limit", help="Only the first N keyframes of "
                                                  "each scene (quick looks)."),
     extras: bool = typer.Option(True, "--extras/--no-extras", help="Also build the label groups beside occupancy "
@@ -80,7 +87,6 @@ def build_occ(
     """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
     from labels.build import BuildOptionError, BuildOptions
     from labels.build import build_occ as run
-    from labels.config import OccConfig
 
     if not dataroot.is_dir():
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder", param_hint="--dataroot")

@@ -16,7 +16,7 @@ def score(
     truth: Path = typer.Option(..., exists=True, file_okay=False,
                                help="Truth folder <truth>/<scene>/<sample_token>.npz (the synthetic world's DIR/truth)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the scores as JSON here"),
-    progress: bool = typer.Option(True, help="Progress bar over keyframes"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over keyframes"),
 ) -> None:
     """Score labels against truth: precision, recall, IoU, mIoU and per-class IoU."""
     from labels.score_store import score_store

@@ -36,12 +36,15 @@ def shard(
     maxsize: str = typer.Option("1GB", "--maxsize", help="Close a shard before it would exceed this size."),
     maxcount: int = typer.Option(100_000, "--maxcount", min=1, help="Close a shard before it would exceed this "
                                  "many samples (a scene is never split)."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Processes writing shards in parallel."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Processes writing shards in parallel "
+                                          "(default: all cores)."),
     strict: bool = typer.Option(False, "--strict", help="Stop at the first bad input instead of skipping it."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace shards of another origin in --out."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", " /--quiet", help="Progress bars (--quiet: "
+                                  "--no-progress)."),
 ) -> None:
     """Write one split as deterministic webdataset shards (resumes a killed run), then its manifest."""
+    from datatools.workers import default_workers
     from shards.build import ShardConfig, write_shards
     from shards.plan import ShardLimits
 
@@ -49,8 +52,8 @@ def shard(
         size = parse_size(maxsize)
     except typer.BadParameter as exc:
         raise typer.BadParameter(exc.message, param_hint="--maxsize") from None
-    config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(size, maxcount), workers,
-                         strict, overwrite, progress=not quiet)
+    config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(size, maxcount),
+                         workers or default_workers(), strict, overwrite, progress=progress)
     with handle_errors():
         summary = write_shards(config)
     typer.echo(summary.describe())

@@ -48,9 +48,11 @@ def synth(
                                              "are several scenes)."),
     nuscenes_sized: bool = typer.Option(False, "--nuscenes-sized", help="Benchmark preset: one scene of 40 keyframes, "
                                         "9 sweeps between them, about 35k points a sweep, with a turn."),
-    no_cameras: bool = typer.Option(False, "--no-cameras", help="Skip rendering the six camera images."),
-    no_truth: bool = typer.Option(False, "--no-truth", help="Skip the analytic truth (truth/ beside the tables)."),
+    cameras: bool = typer.Option(True, "--cameras/--no-cameras", help="Render the six camera images."),
+    truth: bool = typer.Option(True, "--truth/--no-truth", help="Write the analytic truth (truth/ beside the "
+                               "tables)."),
     force: bool = typer.Option(False, "--force", help="Replace a previous synthetic dataroot in --out."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over LiDAR scans."),
 ) -> None:
     """Write a small but format-exact nuScenes dataroot (LiDAR, lidarseg, cameras, boxes, map) and its truth."""
     from datatools.synth import NUSCENES_SIZED, SynthConfig, generate
@@ -61,7 +63,7 @@ def synth(
         raise typer.BadParameter("--scenes must be >= 1")
     changes: dict = {"scenes": n_scenes, "seed": seed, "image_size": _parse_size(image_size),
                      "no_lidarseg_scenes": _parse_scenes(no_lidarseg_scenes, n_scenes),
-                     "cameras": not no_cameras, "truth": not no_truth}
+                     "cameras": cameras, "truth": truth}
     if samples is not None:
         changes["samples"] = samples
     if sweeps_per_keyframe is not None:
@@ -79,5 +81,5 @@ def synth(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     with handle_errors():
-        summary = generate(config, out, overwrite=force)
+        summary = generate(config, out, overwrite=force, progress=progress)
     typer.echo(str(summary))

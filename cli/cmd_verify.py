@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -11,16 +12,19 @@ from cli.errors import EXIT_DATA, handle_errors
 
 def verify(
     folder: Path = typer.Argument(..., exists=True, help="Shard folder (or its manifest.json)."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Processes checking shards in parallel."),
-    no_images: bool = typer.Option(False, "--no-images", help="Skip decoding the JPEG pixels (CRCs are still "
-                                   "checked)."),
-    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Processes checking shards in parallel "
+                                          "(default: all cores)."),
+    images: bool = typer.Option(True, "--images/--no-images", help="Decode the JPEG pixels too (without: the CRCs "
+                                "are still checked)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", " /--quiet", help="Progress bar (--quiet: "
+                                  "--no-progress)."),
 ) -> None:
     """Check checksums, members, shapes and counts of every shard against the manifest and schema."""
+    from datatools.workers import default_workers
     from shards.verify import verify_shards
 
     with handle_errors():
-        report = verify_shards(folder, workers=workers, images=not no_images, progress=not quiet)
+        report = verify_shards(folder, workers=workers or default_workers(), images=images, progress=progress)
     typer.echo(report.describe(), err=not report.ok)
     if not report.ok:
         raise typer.Exit(EXIT_DATA)

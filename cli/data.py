@@ -6,10 +6,9 @@ and calls one library function.
 
 from __future__ import annotations
 
-import typer
+from cli.app import new_app
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="GaussianAD data toolkit: synthetic world, occupancy labels, shards, pictures.")
+app = new_app("GaussianAD data toolkit: synthetic world, occupancy labels, shards, pictures.", no_args_is_help=True)
 
 
 def _register() -> None:

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import sys
 from contextlib import contextmanager
-from typing import Iterator, NoReturn
+from pathlib import Path
+from typing import Iterator, NoReturn, Union
 
 import typer
 
 from datatools.errors import DataError
 
-__all__ = ["EXIT_OK", "EXIT_DATA", "EXIT_USAGE", "EXIT_DIVERGED", "fail", "handle_errors"]
+__all__ = ["EXIT_OK", "EXIT_DATA", "EXIT_USAGE", "EXIT_DIVERGED", "fail", "handle_errors", "require_path"]
 
 EXIT_OK = 0
 EXIT_DATA = 1
@@ -34,6 +35,17 @@ def fail(message: object, code: int = EXIT_DATA) -> NoReturn:
     """Print ``error: <message>`` on stderr and exit with ``code``."""
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
+
+
+def require_path(value: Union[str, Path, None], option: str) -> None:
+    """A local path named on the command line that does not exist is a usage error (:data:`EXIT_USAGE`),
+    like click's ``exists=True``; None and URLs (``scheme://...``, read later) pass.
+
+    Raises:
+        typer.BadParameter: ``value`` is a local path that does not exist.
+    """
+    if value is not None and "://" not in str(value) and not Path(value).exists():
+        raise typer.BadParameter(f"{value} does not exist", param_hint=option)
 
 
 def _is_divergence(exc: BaseException) -> bool:

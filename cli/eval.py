@@ -17,9 +17,10 @@ from typing import Optional
 
 import typer
 
-from cli.errors import handle_errors
+from cli.app import new_app
+from cli.errors import handle_errors, require_path
 
-app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+app = new_app(__doc__.split("\n")[0])
 
 
 class Device(str, Enum):
@@ -56,6 +57,7 @@ def eval_command(
 
     if (shards is None) == (manifest is None):
         raise typer.BadParameter("give exactly one of --shards and --manifest")
+    require_path(manifest, "--manifest")
     if not checkpoint.is_file():
         raise typer.BadParameter(f"checkpoint {checkpoint} does not exist")
     if dataroot is not None and not dataroot.is_dir():

@@ -23,12 +23,13 @@ from typing import List, Optional
 
 import typer
 
-from cli.errors import handle_errors
+from cli.app import new_app
+from cli.errors import handle_errors, require_path
 from cli.overrides import key_values
 from model.config import preset_names
 from model.train.run_config import CONFIG_SUFFIXES, RunConfig
 
-app = typer.Typer(add_completion=False, help=__doc__.split("\n")[0], context_settings={"help_option_names": ["-h", "--help"]})
+app = new_app(__doc__.split("\n")[0])
 
 
 def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
@@ -89,6 +90,8 @@ def train_command(
                                  param_hint="--out")
     if (shards is None) == (manifest is None):
         raise typer.BadParameter("give exactly one of --shards and --manifest")
+    require_path(manifest, "--manifest")
+    require_path(resume_from, "--resume-from")
     _train(run_config, shards, manifest, split, out, resume, resume_from, progress)
 
 

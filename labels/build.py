@@ -12,7 +12,6 @@ started again writes the same label files as an uninterrupted one.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ from tqdm import tqdm
 from datatools.atomic_io import TMP_MARKER
 from datatools.errors import DataError
 from datatools.nuscenes_source import NuScenesSource
+from datatools.workers import default_workers
 from labels.config import OccConfig
 from labels.executors import EXECUTORS, run_inline, run_process_pool, run_ray
 from labels.export_surroundocc import EXPORT_NAME
@@ -32,14 +32,6 @@ from labels.resume import source_key, store_lock
 from labels.scene_task import EXPORTS, SceneResult, SceneTask, build_key, register_source
 
 __all__ = ["BuildOptionError", "BuildOptions", "BuildSummary", "build_occ", "default_workers"]
-
-
-def default_workers() -> int:
-    """All cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return max(1, os.cpu_count() or 1)
 
 
 class BuildOptionError(ValueError):
