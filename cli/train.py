@@ -27,7 +27,7 @@ from cli.app import new_app
 from cli.errors import handle_errors, require_path
 from cli.overrides import key_values
 from model.config import preset_names
-from model.train.run_config import CONFIG_SUFFIXES, RunConfig
+from model.train.run_config import CONFIG_SUFFIXES, RunConfig, resolve_run_config
 
 app = new_app(__doc__.split("\n")[0])
 
@@ -69,19 +69,18 @@ def train_command(
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
     """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/, RUN/config.json and TensorBoard events."""
-    from model.train.run_config import resolve_run_config
-
+    hint = "--config" if config is not None else None
     if resume is not None:
         out = _resumed_run_folder(resume, out, resume_from)
         if config is None:
-            config = str(resume / "config.json")
+            config, hint = str(resume / "config.json"), "--resume"
     model_over, train_over = split_overrides(list(overrides or []))
     if steps is not None:
         train_over["train.steps"] = str(steps)
     try:
         run_config = resolve_run_config(config, model_over, train_over)
     except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--config" if config else None) from None
+        raise typer.BadParameter(str(exc), param_hint=hint) from None
     if print_config:
         typer.echo(json.dumps(run_config.to_dict(), indent=1))
         return
