@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from cli.errors import handle_errors
+from cli.locations import LOCATION_HELP, existing_location
 
 
-def inspect(folder: Path = typer.Argument(..., exists=True, help="Shard folder (or its manifest.json).")) -> None:
+def inspect(folder: str = typer.Argument(..., help=f"Shard folder (or its manifest.json), {LOCATION_HELP}.")) -> None:
     """Print one row per shard and the samples per supervision flag, from the manifest."""
     from shards.inspect import inspect_shards
 
+    existing_location(folder, "shard folder")
     with handle_errors():
         table = inspect_shards(folder)
     typer.echo(table.describe())

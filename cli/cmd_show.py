@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Optional
 import typer
 
 from cli.errors import handle_errors
+from cli.locations import existing_location
 from datatools.errors import DataError
 from datatools.grid import GridSpec
 from datatools.viz.sample import VizSample
@@ -28,7 +29,8 @@ def show(
     out: Path = typer.Option(..., "--out", help="Folder for the PNG files (created)."),
     labels: Optional[Path] = typer.Option(None, "--labels", help="Label store written by build-occ."),
     sample: Optional[str] = typer.Option(None, "--sample", help="Sample token (default: the first sample)."),
-    shards: Optional[Path] = typer.Option(None, "--shards", help="A shard .tar, or a folder of shards."),
+    shards: Optional[str] = typer.Option(None, "--shards", help="A shard .tar, or a folder of shards (or its "
+                                         "manifest.json); a path or a URL."),
     index: Optional[int] = typer.Option(None, "--index", help="With --shards: the i-th sample, in shard order."),
     dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="nuScenes-format dataroot (images, LiDAR)."),
     version: str = typer.Option("v1.0-trainval", "--version", help="Table folder inside the dataroot."),
@@ -60,7 +62,9 @@ def show(
     if bad:
         raise typer.BadParameter(f"--only: unknown picture(s) {', '.join(bad)}; known: "
                                  f"{', '.join(n[:-4] for n in PICTURE_NAMES)}")
-    for name, path in (("--labels", labels), ("--shards", shards), ("--dataroot", dataroot)):
+    if shards is not None:
+        existing_location(shards, "--shards")
+    for name, path in (("--labels", labels), ("--dataroot", dataroot)):
         if path is not None and not path.exists():
             raise typer.BadParameter(f"{name} {path} does not exist")
     with handle_errors():
@@ -76,7 +80,7 @@ def show(
         typer.echo(f"  (no {name}: {reason})")
 
 
-def resolve_sample(labels: Optional[Path] = None, shards: Optional[Path] = None, index: Optional[int] = None,
+def resolve_sample(labels: Optional[Path] = None, shards: Optional[Path | str] = None, index: Optional[int] = None,
                    dataroot: Optional[Path] = None, version: str = "v1.0-trainval",
                    sample: Optional[str] = None) -> VizSample:
     """The sample ``show`` draws, from shards, a label store (plus a dataroot for images), or a dataroot.
@@ -131,29 +135,32 @@ def _from_labels(labels: Path, token: Optional[str], dataroot: Optional[Path], v
     return with_sensors(viz, _from_dataroot(dataroot, version, token))
 
 
-def _from_shards(shards: Path, index: Optional[int], token: Optional[str]) -> VizSample:
-    """Find the sample (by position across the shards, or by token) and read it, images decoded."""
-    from shards.manifest import ShardManifest
+def _from_shards(shards: Path | str, index: Optional[int], token: Optional[str]) -> VizSample:
+    """Find the sample (by position across the shards, or by token) and read it, images decoded;
+    ``shards`` is a path or a URL."""
+    from shards.manifest import MANIFEST_JSON, ShardManifest
     from shards.reader import decode_images, open_shards
+    from shards.remote import join, manifest_location, parent, redact
 
-    if shards.suffix == ".tar":
+    if str(shards).endswith(".tar"):
         url, position, grid = str(shards), None, None
     else:
-        manifest = ShardManifest.load(shards)
-        folder = shards if shards.is_dir() else shards.parent
+        found = manifest_location(shards, MANIFEST_JSON)
+        manifest = ShardManifest.load(found)
+        folder = parent(found)
         entries = [(sh.name, s) for split in manifest.splits for sh in split.shards for s in sh.samples]
         if token is not None:
             hits = [e for e in entries if e[1].token == token]
             if not hits:
-                raise DataError("sample not found in the shards' manifest", shards, token, kind="unknown_sample")
+                raise DataError("sample not found in the shards' manifest", redact(shards), token, kind="unknown_sample")
             name, entry = hits[0]
         else:
             i = 0 if index is None else index
             if not 0 <= i < len(entries):
-                raise DataError(f"--index {i} out of range: the shards hold {len(entries)} samples", shards,
+                raise DataError(f"--index {i} out of range: the shards hold {len(entries)} samples", redact(shards),
                                 kind="unknown_sample")
             name, entry = entries[i]
-        url, position, grid = str(folder / name), entry.position, manifest.grid
+        url, position, grid = join(folder, name), entry.position, manifest.grid
     wanted = None
     for i, s in enumerate(open_shards([url])):
         if (token is not None and s.meta.token == token) or (token is None and i == (

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from cli.errors import EXIT_DATA, handle_errors
+from cli.locations import LOCATION_HELP, existing_location
 
 
 def verify(
-    folder: Path = typer.Argument(..., exists=True, help="Shard folder (or its manifest.json)."),
+    folder: str = typer.Argument(..., help=f"Shard folder (or its manifest.json), {LOCATION_HELP}."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes checking shards in parallel."),
     no_images: bool = typer.Option(False, "--no-images", help="Skip decoding the JPEG pixels (CRCs are still "
                                    "checked)."),
@@ -19,6 +18,7 @@ def verify(
     """Check checksums, members, shapes and counts of every shard against the manifest and schema."""
     from shards.verify import verify_shards
 
+    existing_location(folder, "shard folder")
     with handle_errors():
         report = verify_shards(folder, workers=workers, images=not no_images, progress=not quiet)
     typer.echo(report.describe(), err=not report.ok)

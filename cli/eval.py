@@ -34,7 +34,8 @@ class Device(str, Enum):
 def eval_command(
     checkpoint: Path = typer.Option(..., help="a training checkpoint"),
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern"),
-    manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
+    manifest: Optional[str] = typer.Option(None, help="a shard manifest.json or its folder, a path or a URL "
+                                           "(http(s)://, s3://, gs://, ...) instead of --shards"),
     split: Optional[str] = typer.Option(None, help="with --manifest: the split to evaluate (default every split)"),
     out: Path = typer.Option(..., help="metrics JSON to write"),
     dataroot: Optional[Path] = typer.Option(None, help="nuScenes-format dataroot: detection through the devkit's GT"),
@@ -61,7 +62,7 @@ def eval_command(
     if dataroot is not None and not dataroot.is_dir():
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder")
     with handle_errors():
-        data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+        data = resolve_data_source(shards, manifest, split)
         pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
         train_split = training_split_source(data, baseline_split)
         train_data = train_split if baselines else None

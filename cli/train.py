@@ -46,7 +46,8 @@ def split_overrides(words: list[str]) -> tuple[dict[str, str], dict[str, str]]:
 def train_command(
     overrides: Optional[List[str]] = typer.Argument(None, help="group.key=value (train.*, model.*, loss.*)"),
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
-    manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
+    manifest: Optional[str] = typer.Option(None, help="a shard manifest.json or its folder, a path or a URL "
+                                           "(http(s)://, s3://, gs://, ...) instead of --shards"),
     split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
     config: Preset = typer.Option(Preset.tiny, help="model preset: tiny or paper"),
     steps: Optional[int] = typer.Option(None, help="optimizer steps (same as train.steps=N)"),
@@ -74,7 +75,7 @@ def train_command(
         raise typer.BadParameter(str(exc)) from None
     try:
         with handle_errors():
-            data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+            data = resolve_data_source(shards, manifest, split)
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
                 run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)

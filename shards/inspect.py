@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from datatools.supervision import SUPERVISION_FLAGS
-from shards.manifest import ShardManifest
+from shards.manifest import MANIFEST_JSON, ShardManifest
+from shards.remote import exists, join, manifest_location, parent, redact
 
 __all__ = ["ShardTable", "inspect_shards"]
 
@@ -19,7 +20,7 @@ __all__ = ["ShardTable", "inspect_shards"]
 class ShardTable:
     """The folder's manifest plus which listed shard files are absent on disk."""
 
-    folder: Path
+    folder: str
     manifest: ShardManifest
     missing: tuple[str, ...]
 
@@ -52,17 +53,17 @@ class ShardTable:
 
 
 def inspect_shards(folder: Path | str) -> ShardTable:
-    """Read a shard folder's manifest and note listed shards that are not on disk.
+    """Read a shard folder's manifest (a path or a URL) and note listed shards that are absent
+    (for a URL, an HTTP ``HEAD`` or an fsspec ``isfile`` per shard: no shard is read).
 
     Raises:
         DataError: no readable manifest.
     """
-    folder = Path(folder)
-    if folder.is_file():
-        folder = folder.parent
-    manifest = ShardManifest.load(folder)
-    missing = tuple(sh.name for sh in manifest.shards if not (folder / sh.name).is_file())
-    return ShardTable(folder, manifest, missing)
+    found = manifest_location(folder, MANIFEST_JSON)
+    where = parent(found)
+    manifest = ShardManifest.load(found)
+    missing = tuple(sh.name for sh in manifest.shards if not exists(join(where, sh.name)))
+    return ShardTable(redact(where), manifest, missing)
 
 
 def _table(rows: list[tuple[str, ...]], right: tuple[int, ...]) -> list[str]:

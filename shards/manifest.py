@@ -196,7 +196,7 @@ class ShardManifest:
         return doc
 
     @classmethod
-    def from_dict(cls, doc: dict, path: Optional[Path] = None) -> ShardManifest:
+    def from_dict(cls, doc: dict, path: Optional[Path | str] = None) -> ShardManifest:
         """Parse a manifest dict.
 
         Raises:
@@ -224,23 +224,39 @@ class ShardManifest:
 
     @classmethod
     def load(cls, path: Path | str) -> ShardManifest:
-        """Read ``manifest.json`` (a folder means ``<folder>/manifest.json``).
+        """Read ``manifest.json`` (a folder means ``<folder>/manifest.json``), from disk or from a URL
+        (``http(s)://``, or any fsspec protocol with the ``remote`` extra: see :mod:`shards.remote`).
 
         Raises:
-            DataError: missing, not JSON, or malformed.
+            DataError: missing, unreachable, not JSON, or malformed.
         """
+        from shards.remote import is_url, manifest_location, read_bytes, redact
+
+        if is_url(path):
+            url = manifest_location(path, MANIFEST_JSON)
+            try:
+                data = read_bytes(url)
+            except DataError as exc:
+                if exc.kind == "missing_shards":
+                    raise DataError("shard manifest not found", exc.path, kind="missing_manifest") from None
+                raise
+            return cls._parse(data, redact(url))
         path = Path(path)
         if path.is_dir():
             path = path / MANIFEST_JSON
         if not path.is_file():
             raise DataError("shard manifest not found", path, kind="missing_manifest")
+        return cls._parse(path.read_bytes(), path)
+
+    @classmethod
+    def _parse(cls, data: bytes, where: Path | str) -> ShardManifest:
         try:
-            doc = json.loads(path.read_text())
+            doc = json.loads(data)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"shard manifest is not valid JSON: {exc}", path, kind="bad_manifest") from None
+            raise DataError(f"shard manifest is not valid JSON: {exc}", where, kind="bad_manifest") from None
         if not isinstance(doc, dict):
-            raise DataError("shard manifest is not a JSON object", path, kind="bad_manifest")
-        return cls.from_dict(doc, path)
+            raise DataError("shard manifest is not a JSON object", where, kind="bad_manifest")
+        return cls.from_dict(doc, where)
 
     def write(self, folder: Path | str) -> None:
         """Write ``manifest.json`` and ``manifest.parquet`` into ``folder``, each atomically."""

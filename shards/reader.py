@@ -29,7 +29,8 @@ from datatools.grid import GridSpec
 from datatools.npz import npz_arrays
 from datatools.records import CAMERA_CHANNELS
 from datatools.supervision import SUPERVISION_FLAGS
-from shards.manifest import ShardManifest
+from shards.manifest import MANIFEST_JSON, ShardManifest
+from shards.remote import join, manifest_location, parent, redact
 from shards.sample import GROUP_TYPES, Calibration, SampleMeta, ShardSample, SupervisionFlags
 from shards.schema import (
     CAMERA_MEMBERS,
@@ -41,6 +42,7 @@ from shards.schema import (
     flags_of_version,
     member_spec,
 )
+from shards.streaming import tar_samples
 
 __all__ = ["decode_sample", "decode_samples", "check_shards_complete", "decode_images", "decode_images_stage",
            "shard_urls", "open_shards", "REDUCE_FLAGS"]
@@ -301,30 +303,37 @@ def decode_images_stage(samples: Iterable[ShardSample], reduce: int = 1) -> Iter
 
 
 def shard_urls(source: Union[str, Path, Sequence[Union[str, Path]]], split: Optional[str] = None) -> list[str]:
-    """Shard URLs from a manifest (file or folder) or from URLs given directly.
+    """Shard URLs from a manifest (file or folder, on disk or at a URL) or from URLs given directly.
 
     Args:
-        source: a shard folder, a ``manifest.json``, one URL / path of a ``.tar``, or a list of them.
+        source: a shard folder or a ``manifest.json`` (a path, or a URL: see
+            :func:`shards.remote.manifest_location`), one URL / path of a ``.tar``, or a list of them.
+            A manifest's shards are resolved relative to its folder.
         split: with a manifest, only this split's shards (default: every split).
     Raises:
-        DataError: a manifest that is missing or malformed, or of an unknown schema version.
+        DataError: a manifest that is missing, unreachable or malformed, or of an unknown schema version.
     """
     if isinstance(source, (list, tuple)):
         return [str(s) for s in source]
     text = str(source)
-    if text.endswith(".tar") or "://" in text or text.startswith("pipe:"):
+    if _is_shard(text):
         return [text]
-    manifest = _manifest(source)
-    folder = Path(source) if Path(source).is_dir() else Path(source).parent
+    location = manifest_location(text, MANIFEST_JSON)
+    manifest = _manifest(location)
     splits = [manifest.split(split)] if split is not None else list(manifest.splits)
-    return [str(folder / sh.name) for s in splits for sh in s.shards]
+    return [join(parent(location), sh.name) for s in splits for sh in s.shards]
+
+
+def _is_shard(text: str) -> bool:
+    """A single shard given directly (not a manifest or its folder)."""
+    return text.endswith(".tar") or text.startswith("pipe:")
 
 
 def _manifest(source: Union[str, Path]) -> ShardManifest:
     manifest = ShardManifest.load(source)
     if manifest.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
         raise DataError(f"shards have schema version {manifest.schema_version}, this code reads "
-                        f"{', '.join(map(str, SUPPORTED_SCHEMA_VERSIONS))}", source, kind="unknown_schema")
+                        f"{', '.join(map(str, SUPPORTED_SCHEMA_VERSIONS))}", redact(source), kind="unknown_schema")
     return manifest
 
 
@@ -333,7 +342,8 @@ def open_shards(source: Union[str, Path, Sequence[Union[str, Path]]], split: Opt
     """A simple in-order pipeline over shards: raw tar samples -> :class:`ShardSample`.
 
     For tools, tests, evaluation and benchmarks (no shuffling, resampling or node splitting: the
-    trainer builds those around the same stages).
+    trainer builds those around the same stages). Remote shards are streamed, retried and read
+    ahead by :func:`shards.streaming.tar_samples`.
 
     Args:
         source: see :func:`shard_urls`; with a manifest its grid checks occupancy shapes.
@@ -347,17 +357,10 @@ def open_shards(source: Union[str, Path, Sequence[Union[str, Path]]], split: Opt
 
     urls = shard_urls(source, split)
     grid = None
-    if not isinstance(source, (list, tuple)) and not str(source).endswith(".tar"):
-        grid = _manifest(source).grid
-    stages = [wds.SimpleShardList(urls), wds.tarfile_to_samples(handler=_raise_corrupt),
+    if not isinstance(source, (list, tuple)) and not _is_shard(str(source)):
+        grid = _manifest(manifest_location(source, MANIFEST_JSON)).grid
+    stages = [wds.SimpleShardList(urls), tar_samples,
               lambda it: decode_samples(it, grid, check_crc), check_shards_complete]
     if reduce is not None:
         stages.append(lambda it: decode_images_stage(it, reduce))
     return wds.DataPipeline(*stages)
-
-
-def _raise_corrupt(exn: Exception) -> bool:
-    # webdataset's tar stage appends " @ <shard>" to the message; keep it, in our error type.
-    if isinstance(exn, DataError):
-        raise exn
-    raise DataError(f"shard cannot be read ({type(exn).__name__}: {exn})", kind="corrupt_shard") from exn

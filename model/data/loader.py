@@ -49,7 +49,9 @@ from datatools.grid import DEFAULT_GRID, GridSpec
 from model.data.packed import PackedBatch, concat_packed, pack_samples
 from shards.manifest import MANIFEST_JSON, ShardManifest
 from shards.reader import decode_sample
+from shards.remote import is_url, join, manifest_location, parent, redact
 from shards.schema import SUPPORTED_SCHEMA_VERSIONS
+from shards.streaming import tar_samples
 
 __all__ = ["StreamConfig", "ShardStream", "build_loader", "slot_shards", "DataSource", "resolve_data_source"]
 
@@ -117,6 +119,7 @@ class DataSource:
         description: what the user gave (a pattern or a manifest path), for logs and checkpoints.
         source_dataroot, source_version: the dataroot the shards were made from, as the manifest
             records it ("" without a manifest).
+        manifest: the manifest the shards were found in or beside, a path or a URL ("" without one).
     """
 
     urls: tuple[str, ...]
@@ -125,18 +128,23 @@ class DataSource:
     description: str
     source_dataroot: str = ""
     source_version: str = ""
+    manifest: str = ""
 
     def to_dict(self) -> dict:
-        return {"urls": list(self.urls), "schema_version": self.schema_version,
-                "grid": self.grid.to_dict() if self.grid is not None else None, "description": self.description,
-                "source_dataroot": self.source_dataroot, "source_version": self.source_version}
+        """JSON values for ``config.json`` and checkpoints; URLs without their credentials."""
+        return {"urls": [redact(u) for u in self.urls], "schema_version": self.schema_version,
+                "grid": self.grid.to_dict() if self.grid is not None else None,
+                "description": redact(self.description), "source_dataroot": self.source_dataroot,
+                "source_version": self.source_version, "manifest": redact(self.manifest)}
 
 
 def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = None,
                         split: Optional[str] = None) -> DataSource:
     """Shards from a URL / brace pattern (``S/train-{000000..000123}.tar``) or from a manifest.
 
-    With a pattern, a ``manifest.json`` in the shards' folder (when there is one) supplies the
+    ``manifest`` is a ``manifest.json`` or its folder, on disk or at a URL (``http(s)://`` always, the
+    fsspec protocols with the ``remote`` extra: :mod:`shards.remote`); its shards are resolved
+    relative to it, and remote ones are streamed (:mod:`shards.streaming`). With a pattern, a ``manifest.json`` in the shards' folder (when there is one) supplies the
     grid and schema version; without one, the first sample's ``meta.json`` gives the version.
 
     Raises:
@@ -148,32 +156,34 @@ def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = 
     if (shards is None) == (manifest is None):
         raise DataError("give exactly one of --shards and --manifest", kind="bad_arguments")
     if manifest is not None:
-        man = ShardManifest.load(manifest)
-        folder = Path(manifest) if Path(manifest).is_dir() else Path(manifest).parent
+        found = manifest_location(manifest, MANIFEST_JSON)
+        man = ShardManifest.load(found)
         splits = [man.split(split)] if split else list(man.splits)
-        urls = tuple(str(folder / sh.name) for sp in splits for sh in sp.shards)
-        version, grid, desc = man.schema_version, man.grid, str(manifest)
+        urls = tuple(join(parent(found), sh.name) for sp in splits for sh in sp.shards)
+        version, grid, desc = man.schema_version, man.grid, redact(manifest)
     else:
         urls = tuple(wds.shardlists.expand_urls(shards))
-        desc = shards
+        desc = redact(shards)
         _check_exist(urls, desc)
-        beside = Path(urls[0]).parent / MANIFEST_JSON if "://" not in urls[0] else None
-        man = ShardManifest.load(beside) if beside is not None and beside.is_file() else None
+        beside = Path(urls[0]).parent / MANIFEST_JSON if not is_url(urls[0]) else None
+        found = str(beside) if beside is not None and beside.is_file() else ""
+        man = ShardManifest.load(found) if found else None
         version = man.schema_version if man is not None else _first_schema_version(urls)
         grid = man.grid if man is not None else None
     _check_exist(urls, desc)
     if version not in SUPPORTED_SCHEMA_VERSIONS:
-        raise DataError(f"shards have schema version {version}, this code reads {SUPPORTED_SCHEMA_VERSIONS}", desc,
-                        kind="unknown_schema")
+        raise DataError(f"shards have schema version {version}, this code reads {SUPPORTED_SCHEMA_VERSIONS}",
+                        desc, kind="unknown_schema")
     source = man.source if man is not None else None
-    return DataSource(urls, int(version), grid, desc, source.dataroot if source else "", source.version if source else "")
+    return DataSource(urls, int(version), grid, desc, source.dataroot if source else "",
+                      source.version if source else "", found)
 
 
 def _check_exist(urls: Sequence[str], desc: str) -> None:
     if not urls:
         raise DataError("no shards to read", desc, kind="missing_shards")
     for u in urls:
-        if "://" not in u and not u.startswith("pipe:") and not Path(u).is_file():
+        if not is_url(u) and not u.startswith("pipe:") and not Path(u).is_file():
             raise DataError("shard file does not exist", u, kind="missing_shards")
 
 
@@ -230,16 +240,9 @@ def _seed(cfg: StreamConfig, *parts: int) -> int:
     return int(np.random.SeedSequence([cfg.seed, cfg.reseed, cfg.rank, *parts]).generate_state(1)[0])
 
 
-def _raise_shard_error(exn: Exception) -> bool:
-    if isinstance(exn, DataError):
-        raise exn
-    raise DataError(f"shard cannot be read ({type(exn).__name__}: {exn})", kind="corrupt_shard") from exn
-
-
 def _tar_samples(shard_dicts: Iterator[dict]) -> Iterator[dict]:
-    import webdataset as wds
-
-    return wds.tarfile_to_samples(handler=_raise_shard_error)(shard_dicts)
+    """Raw samples of the shards, local or remote (retried and read ahead: :mod:`shards.streaming`)."""
+    return tar_samples(shard_dicts)
 
 
 class ShardStream(IterableDataset):

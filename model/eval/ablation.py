@@ -32,7 +32,7 @@ import tarfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 import torch
@@ -44,6 +44,7 @@ from model.eval.scores import PassMetrics, PassScores
 from model.nn.temporal import TemporalState
 from shards.manifest import ShardManifest
 from shards.reader import decode_sample
+from shards.remote import is_url, join, read_range, redact
 from shards.sample import ShardSample
 
 __all__ = ["BLANK_RGB", "CAMERA_GAIN_THRESHOLD", "DonorPlan", "choose_donors", "donor_keyframe", "SampleLocation",
@@ -109,15 +110,15 @@ class SampleLocation:
     size: int
 
 
-def scene_index(manifest: ShardManifest, folder: Path, urls: Optional[Sequence[str]] = None
+def scene_index(manifest: ShardManifest, folder: Union[Path, str], urls: Optional[Sequence[str]] = None
                 ) -> dict[str, list[SampleLocation]]:
     """Scene -> its keyframes' locations in keyframe order, over the manifest's shards in ``folder``
-    (only those among ``urls`` when given)."""
-    wanted = None if urls is None else {str(Path(u)) for u in urls}
+    (a path or a URL; only those among ``urls`` when given)."""
+    wanted = None if urls is None else {_same(u) for u in urls}
     index: dict[str, list[tuple[int, SampleLocation]]] = {}
     for shard in manifest.shards:
-        url = str(Path(folder) / shard.name)
-        if wanted is not None and url not in wanted:
+        url = join(folder, shard.name)
+        if wanted is not None and _same(url) not in wanted:
             continue
         for s in shard.samples:
             index.setdefault(s.scene, []).append((s.sample_index, SampleLocation(url, s.offset, s.bytes)))
@@ -141,13 +142,16 @@ class DonorImages:
         return _read_sample(locations[donor_keyframe(keyframe, len(locations))]).jpeg
 
 
+def _same(location: str) -> str:
+    """A location spelled one way (local paths normalised; URLs as they are)."""
+    return location if is_url(location) else str(Path(location))
+
+
 def _read_sample(loc: SampleLocation) -> ShardSample:
-    """One sample read from its byte range of a shard (members grouped as webdataset does, checked
-    by :func:`shards.reader.decode_sample`)."""
-    with open(loc.url, "rb") as f:
-        f.seek(loc.offset)
-        chunk = f.read(loc.size)
-    raw: dict = {"__url__": loc.url}
+    """One sample read from its byte range of a shard, on disk or at a URL (an HTTP range request;
+    members grouped as webdataset does, checked by :func:`shards.reader.decode_sample`)."""
+    chunk = read_range(loc.url, loc.offset, loc.size)
+    raw: dict = {"__url__": redact(loc.url)}
     with tarfile.open(fileobj=io.BytesIO(chunk), mode="r:") as tar:
         for info in tar:
             if info.isfile():

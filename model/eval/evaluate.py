@@ -69,6 +69,7 @@ from model.nn.temporal import TemporalState
 from model.train.checkpoint import load_checkpoint
 from shards.manifest import MANIFEST_JSON, ShardManifest
 from shards.reader import open_shards
+from shards.remote import is_url, parent
 from shards.sample import ShardSample
 
 __all__ = ["EvalConfig", "EvalReport", "BaselineReport", "evaluate", "format_table", "upsample_labels",
@@ -281,10 +282,10 @@ def _donor_images(cfg: EvalConfig) -> DonorImages:
     found = _manifest_file(cfg.data)
     if found is None:
         return DonorImages(DonorPlan({}, "", "no shard manifest: the scenes and their byte offsets are unknown"), {})
-    index = scene_index(ShardManifest.load(found), found.parent, cfg.data.urls)
+    index = scene_index(ShardManifest.load(found), parent(found), cfg.data.urls)
     train = cfg.donor_data if cfg.donor_data is not None else cfg.baseline_data
     train_file = _manifest_file(train) if train is not None else None
-    fallback = scene_index(ShardManifest.load(train_file), train_file.parent, train.urls) if train_file else {}
+    fallback = scene_index(ShardManifest.load(train_file), parent(train_file), train.urls) if train_file else {}
     plan = choose_donors(list(index), list(fallback), "training split")
     return DonorImages(plan, {**fallback, **index})
 
@@ -384,16 +385,14 @@ def training_split_source(data: DataSource, split: str = "train") -> Optional[Da
     return resolve_data_source(None, str(file), split)
 
 
-def _manifest_file(data: DataSource) -> Optional[Path]:
-    """The manifest that describes ``data``: its own manifest, or the one beside its first shard."""
-    given = Path(data.description)
-    candidates = [given] if given.suffix == ".json" or given.is_dir() else []
-    if data.urls and "://" not in data.urls[0]:
-        candidates.append(Path(data.urls[0]).parent / MANIFEST_JSON)
-    for path in candidates:
-        file = path / MANIFEST_JSON if path.is_dir() else path
-        if file.is_file():
-            return file
+def _manifest_file(data: DataSource) -> Optional[str]:
+    """The manifest that describes ``data`` (a path or a URL): its own manifest, or the one beside its first shard."""
+    if data.manifest:
+        return data.manifest
+    if data.urls and not is_url(data.urls[0]):
+        beside = Path(data.urls[0]).parent / MANIFEST_JSON
+        if beside.is_file():
+            return str(beside)
     return None
 
 
