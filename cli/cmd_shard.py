@@ -30,7 +30,8 @@ def shard(
     version: str = typer.Option(..., "--version", help="Table folder, e.g. v1.0-trainval or v1.0-synth."),
     labels: Path = typer.Option(..., "--labels", exists=True, file_okay=False,
                                 help="Label store written by build-occ (its manifest.json gives grid and flags)."),
-    out: Path = typer.Option(..., "--out", help="Shard folder S: S/<split>-NNNNNN.tar, S/manifest.json, .parquet."),
+    out: str = typer.Option(..., "--out", help="Shard folder S: S/<split>-NNNNNN.tar, S/manifest.json, .parquet; "
+                            "or a URL that fsspec can write (s3://bucket/S, file:///S, ...)."),
     split: Optional[str] = typer.Option(None, "--split", help="Devkit split (train, val, mini_train, ...) or a key "
                                         "of the dataroot's <version>/splits.json; default every scene ('all')."),
     maxsize: str = typer.Option("1GB", "--maxsize", help="Close a shard before it would exceed this size."),
@@ -49,7 +50,9 @@ def shard(
         size = parse_size(maxsize)
     except typer.BadParameter as exc:
         raise typer.BadParameter(exc.message, param_hint="--maxsize") from None
-    config = ShardConfig(dataroot, version, labels, out, split, ShardLimits(size, maxcount), workers,
+    from shards.remote import is_url
+
+    config = ShardConfig(dataroot, version, labels, out if is_url(out) else Path(out), split, ShardLimits(size, maxcount), workers,
                          strict, overwrite, progress=not quiet)
     with handle_errors():
         summary = write_shards(config)

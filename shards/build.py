@@ -16,7 +16,7 @@ import time
 from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Union
 
 from tqdm import tqdm
 
@@ -39,6 +39,7 @@ from shards.manifest import (
     write_json_atomic,
 )
 from shards.plan import ShardLimits, ShardPlan, plan_shards
+from shards.remote import is_url
 from shards.schema import SCHEMA_VERSION
 from shards.writer import ShardResult, write_shard
 
@@ -52,7 +53,8 @@ class ShardConfig:
     Attributes:
         dataroot, version: the nuScenes-format source.
         labels: the label store folder, or None for shards of images and calibration only.
-        out: the shard folder ``S``.
+        out: the shard folder ``S``, or the URL of an fsspec location that can be written (a bucket,
+            ``file://``: :mod:`shards.publish`).
         split: split name (devkit or the dataroot's ``splits.json``); None = every scene, named ``all``.
         limits: when to close a shard.
         workers: processes writing shards in parallel (each writes whole shards).
@@ -65,7 +67,7 @@ class ShardConfig:
     dataroot: Path
     version: str
     labels: Optional[Path]
-    out: Path
+    out: Union[Path, str]
     split: Optional[str] = None
     limits: ShardLimits = ShardLimits()
     workers: int = 1
@@ -88,7 +90,7 @@ class ShardSummary:
         seconds: wall time of the whole run; write_seconds: of the shard writing alone.
     """
 
-    out: Path
+    out: Union[Path, str]
     split: str
     shards_written: int
     shards_reused: int
@@ -117,11 +119,15 @@ def write_shards(config: ShardConfig) -> ShardSummary:
     """Shard one split of a dataroot and its label store into ``config.out``.
 
     Returns:
-        A summary; the manifest is in ``config.out``.
+        A summary; the manifest is in ``config.out`` (written last, when it is a URL).
     Raises:
         DataError: bad dataroot, label store or split; ``out`` holding shards of another origin
             (without ``overwrite``); with ``strict``, the first bad input.
     """
+    if is_url(config.out):
+        from shards.publish import publish_shards
+
+        return publish_shards(config)
     t0 = time.perf_counter()
     out = Path(config.out).resolve()
     if out.exists() and not out.is_dir():
