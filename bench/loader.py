@@ -11,7 +11,10 @@ For 1 and 2 DataLoader workers, in the same run and on the same shards:
 - ``pipeline_with_cpu_expansion``: the same plus ``PackedBatch.to("cpu")`` in the training process
   (what CPU training pays; on a GPU the expansion runs on the device);
 - ``transfer_only``: a DataLoader moving tensors of a packed sample's size from its workers with no
-  work at all: the floor that inter-process transfer alone sets on this machine.
+  work at all: the floor that inter-process transfer alone sets on this machine;
+- ``pipeline_http``: ``pipeline`` again with the shards read over HTTP from the manifest's URL,
+  served by ``http.server`` on 127.0.0.1 in this process (streamed, read ahead, retried:
+  ``shards.streaming``), and ``http_vs_local``, its rate over the local one.
 
 Two model inputs: ``paper`` (896 x 1600, full-size decode) and ``tiny`` (96 x 160, 1/8 DCT decode).
 The data: the synthetic world at nuScenes camera size with a label store of every group on the
@@ -26,6 +29,7 @@ nothing but the floor.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import shutil
@@ -42,7 +46,7 @@ from _common import label_groups  # noqa: E402
 from datatools.classes import OCC_EMPTY  # noqa: E402
 from datatools.grid import DEFAULT_GRID  # noqa: E402
 from datatools.supervision import SUPERVISION_FLAGS  # noqa: E402
-from model.data.loader import StreamConfig, build_loader  # noqa: E402
+from model.data.loader import StreamConfig, build_loader, resolve_data_source  # noqa: E402
 from model.data.packed import choose_reduce  # noqa: E402
 
 VERSION = "v1.0-synth"
@@ -171,6 +175,27 @@ def _transfer_rate(image_shape: tuple[int, ...], workers: int, batches: int) -> 
     return batches / (time.perf_counter() - t)
 
 
+@contextlib.contextmanager
+def _http_server(folder: Path):
+    """``http://127.0.0.1:<port>`` serving ``folder`` from a thread of this process (``http.server``)."""
+    import threading
+    from functools import partial
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+    class Quiet(SimpleHTTPRequestHandler):
+        def log_message(self, *args) -> None:
+            pass
+
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), partial(Quiet, directory=str(folder)))
+    httpd.daemon_threads = True
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        yield f"http://127.0.0.1:{httpd.server_address[1]}"
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/gaussianad-bench-loader"))
@@ -185,6 +210,9 @@ def main() -> None:
     urls = tuple(str(p) for p in sorted(shard_dir.glob("*.tar")))
     jpegs = _jpegs(shard_dir)
     results = []
+    server = contextlib.ExitStack()
+    base = server.enter_context(_http_server(shard_dir))
+    http_urls = resolve_data_source(manifest=f"{base}/manifest.json").urls
     for name in args.models:
         size = MODELS[name]
         reduce = choose_reduce(1600, size[1], 1.1)
@@ -194,11 +222,14 @@ def main() -> None:
             cpu_batch = _pipeline_rate(urls, size, w, args.batches, expand=True)
             dec_w = -(-1600 // reduce)
             transfer = _transfer_rate((6, -(-900 // reduce), dec_w, 3), w, 4 * args.batches)
+            http = _pipeline_rate(http_urls, size, w, args.batches, expand=False)
             results.append({"model_input": f"{size[0]}x{size[1]}", "preset": name, "jpeg_reduce": reduce,
                             "workers": w, "decode_samples_per_s": round(dec, 2),
                             "pipeline_samples_per_s": round(pipe, 2), "overhead": round(1 - pipe / dec, 3),
                             "pipeline_with_cpu_expansion_samples_per_s": round(cpu_batch, 2),
-                            "transfer_only_samples_per_s": round(transfer, 2)})
+                            "transfer_only_samples_per_s": round(transfer, 2),
+                            "pipeline_http_samples_per_s": round(http, 2), "http_vs_local": round(http / pipe, 3)})
+    server.close()
     real = (REALDATA / "nuscenes-keyframe").is_dir()
     print(json.dumps({"benchmark": "loader",
                       "images": "6 x 1600x900 JPEG per sample (" + ("real nuScenes photos" if real else "synthetic") + ")",
