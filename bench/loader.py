@@ -218,11 +218,11 @@ def main() -> None:
         reduce = choose_reduce(1600, size[1], 1.1)
         for w in args.workers:
             pipe = _pipeline_rate(urls, size, w, args.batches, expand=False)
+            http = _pipeline_rate(http_urls, size, w, args.batches, expand=False)  # right after: same load
             dec = _decode_rate(jpegs, reduce, w, seconds=max(args.batches / max(pipe, 1e-9), 3.0))
             cpu_batch = _pipeline_rate(urls, size, w, args.batches, expand=True)
             dec_w = -(-1600 // reduce)
             transfer = _transfer_rate((6, -(-900 // reduce), dec_w, 3), w, 4 * args.batches)
-            http = _pipeline_rate(http_urls, size, w, args.batches, expand=False)
             results.append({"model_input": f"{size[0]}x{size[1]}", "preset": name, "jpeg_reduce": reduce,
                             "workers": w, "decode_samples_per_s": round(dec, 2),
                             "pipeline_samples_per_s": round(pipe, 2), "overhead": round(1 - pipe / dec, 3),

@@ -5,6 +5,9 @@ connection."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -17,6 +20,7 @@ from cli.train import app as train_app
 from shards.manifest import ShardManifest
 
 runner = CliRunner()
+REPO = Path(__file__).resolve().parents[1]
 STEPS = 3
 
 
@@ -82,5 +86,24 @@ def test_training_through_dropped_connections_sees_the_clean_runs_samples(shard_
     with ShardServer(shard_dir, Faults(cut_after=30_000)) as server:
         remote = _train(f"{server.url}/manifest.json", tmp_path / "run")
     assert _losses(remote) == _losses(local)
+    gets = server.gets()
+    assert len(gets) > len(set(gets))  # shards were cut and read again
+
+
+@pytest.mark.slow
+def test_two_ddp_ranks_through_dropped_connections_take_the_same_steps(shard_dir, tmp_path):
+    out = tmp_path / "ddp"
+    overrides = [f"{k}={v}" for k, v in train_data.MICRO_OVERRIDES.items()]
+    with ShardServer(shard_dir, Faults(cut_after=30_000)) as server:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1", "--nproc_per_node",
+               "2", "-m", "cli.train", "--manifest", f"{server.url}/manifest.json", "--config", "tiny", "--steps",
+               str(STEPS), "--out", str(out), "--no-progress", *overrides, "train.batch_size=1",
+               "train.num_workers=0", "train.log_every=1", "train.checkpoint_every=1000"]
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "GAUSSIANAD_READ_BACKOFF": "0.01"}
+        proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    reports = [json.loads((out / "ranks" / f"rank-{r:05d}.json").read_text()) for r in range(2)]
+    assert reports[0]["steps"] == reports[1]["steps"] == STEPS
+    assert reports[0]["param_sha256"] == reports[1]["param_sha256"]
     gets = server.gets()
     assert len(gets) > len(set(gets))  # shards were cut and read again
