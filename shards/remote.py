@@ -243,9 +243,7 @@ def open_location(location: Location, timeout_s: float = 60.0, offset: int = 0,
     """
     text = str(location)
     if not is_url(text):
-        f = open(text, "rb")
-        f.seek(offset)
-        return f if length is None else io.BytesIO(f.read(length))
+        return _opened_at(open(text, "rb"), offset, length)
     if is_http(text):
         headers = {}
         if offset or length is not None:
@@ -263,10 +261,17 @@ def open_location(location: Location, timeout_s: float = 60.0, offset: int = 0,
             raise OSError(f"{redact(text)}: the server ignored the byte range (HTTP {response.status})")
         return io.BufferedReader(_HttpBody(response, text), 1 << 20)
     fs, path = fsspec_filesystem(text)
-    f = fs.open(path, "rb")
+    return _opened_at(fs.open(path, "rb"), offset, length)
+
+
+def _opened_at(f, offset: int, length: Optional[int]):
+    """``f`` from ``offset``; with a ``length``, those bytes read into memory and ``f`` closed."""
     if offset:
         f.seek(offset)
-    return f if length is None else io.BytesIO(f.read(length))
+    if length is None:
+        return f
+    with f:
+        return io.BytesIO(f.read(length))
 
 
 def exists(location: Location, policy: Optional[RetryPolicy] = None) -> bool:

@@ -147,6 +147,13 @@ class ShardServer:
         self.httpd.server_close()
 
 
+def served_shards(base: Path) -> Path:
+    """The small shard folder the remote tests serve (3 scenes x 3 keyframes, 3 shards), built once per session."""
+    import train_data
+
+    return train_data.build_shards(base / "remote_shards", scenes=3, samples=3, maxcount=3)
+
+
 def copy_with_flipped_byte(folder: Path, out: Path, shard: str, at: int) -> Path:
     """A copy of a shard folder whose ``shard`` has the byte at offset ``at`` inverted."""
     shutil.copytree(folder, out)

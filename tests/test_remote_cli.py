@@ -8,20 +8,19 @@ import json
 from pathlib import Path
 
 import pytest
-import train_data
-from http_shards import ShardServer, copy_with_flipped_byte
+from http_shards import ShardServer, copy_with_flipped_byte, served_shards
 from typer.testing import CliRunner
 
 from cli.data import app
 from shards.manifest import ShardManifest
+from shards.reader import open_shards
 
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
 def shard_dir(tmp_path_factory) -> Path:
-    return train_data.build_shards(tmp_path_factory.getbasetemp() / "remote_cli_shards", scenes=2, samples=3,
-                                   maxcount=3)
+    return served_shards(tmp_path_factory.getbasetemp())
 
 
 def test_verify_and_inspect_a_url(shard_dir):
@@ -30,7 +29,7 @@ def test_verify_and_inspect_a_url(shard_dir):
         verified = runner.invoke(app, ["verify", f"{server.url}/manifest.json", "--quiet"])
         inspected = runner.invoke(app, ["inspect", server.url])
     assert verified.exit_code == 0, verified.output
-    assert verified.output.startswith(f"OK: 2 shards, 6 samples checked in {server.url},")
+    assert verified.output.startswith(f"OK: 3 shards, 9 samples checked in {server.url},")
     assert inspected.exit_code == 0, inspected.output
     # the same table, under the URL's name
     assert inspected.output.replace(server.url, str(shard_dir)) == local_inspect.output
@@ -72,16 +71,17 @@ def test_shard_out_to_a_file_url_writes_the_same_bytes(shard_dir, tmp_path):
             "--maxcount", "3", "--quiet", "--out", f"file://{out}"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "2 shards (2 written, 0 kept)" in res.output and f"-> file://{out}" in res.output
+    assert "3 shards (3 written, 0 kept)" in res.output and f"-> file://{out}" in res.output
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["manifest.json", "manifest.parquet", *(sh.name for sh in ShardManifest.load(out).shards)])
     assert json.loads((out / "manifest.json").read_text()) == json.loads((shard_dir / "manifest.json").read_text())
     for sh in ShardManifest.load(shard_dir).shards:
         assert (out / sh.name).read_bytes() == (shard_dir / sh.name).read_bytes()
     again = runner.invoke(app, args)  # the shards are there already: only the manifests go up again
-    assert again.exit_code == 0 and "2 shards (0 written, 2 kept)" in again.output, again.output
+    assert again.exit_code == 0 and "3 shards (0 written, 3 kept)" in again.output, again.output
     verified = runner.invoke(app, ["verify", f"file://{out}", "--quiet"])
     assert verified.exit_code == 0, verified.output
+    assert [s.meta.token for s in open_shards(f"file://{out}")] == [s.meta.token for s in open_shards(shard_dir)]
 
 
 def test_a_protocol_without_its_package_is_an_error_naming_it():

@@ -3,12 +3,13 @@ dropped and stalled connections, a server that always fails, credentials kept ou
 
 from __future__ import annotations
 
+import tarfile
 import time
 from pathlib import Path
 
 import pytest
 import train_data
-from http_shards import Faults, ShardServer
+from http_shards import Faults, ShardServer, copy_with_flipped_byte, served_shards
 
 from datatools.errors import DataError
 from model.data.loader import StreamConfig, build_loader, resolve_data_source
@@ -20,7 +21,7 @@ from shards.streaming import tar_samples
 
 @pytest.fixture(scope="module")
 def shard_dir(tmp_path_factory) -> Path:
-    return train_data.build_shards(tmp_path_factory.getbasetemp() / "remote_shards", scenes=3, samples=3, maxcount=3)
+    return served_shards(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture
@@ -142,3 +143,15 @@ def test_the_training_stream_over_a_faulty_server_equals_the_local_one(shard_dir
         remote = tokens(resolve_data_source(manifest=f"{server.url}/manifest.json").urls)
     assert remote == local
     assert len(server.gets()) > len(set(server.gets()))  # connections were cut and read again
+
+
+def test_a_damaged_shard_fails_its_checksum_with_its_url_named(shard_dir, quick_retries, tmp_path):
+    entry = ShardManifest.load(shard_dir).shards[1]
+    with tarfile.open(shard_dir / entry.name) as tar:
+        jpeg = tar.getmember(f"{entry.samples[2].token}.cam_front.jpg").offset_data + 100
+    damaged = copy_with_flipped_byte(shard_dir, tmp_path / "s", entry.name, jpeg)
+    with ShardServer(damaged) as server:
+        with pytest.raises(DataError) as err:
+            list(open_shards(f"{server.url}/manifest.json"))
+    assert err.value.kind == "corrupt_shard" and err.value.path == f"{server.url}/{entry.name}"
+    assert err.value.sample == entry.samples[2].token and "CRC-32" in err.value.message
