@@ -107,3 +107,19 @@ def test_two_ddp_ranks_through_dropped_connections_take_the_same_steps(shard_dir
     assert reports[0]["param_sha256"] == reports[1]["param_sha256"]
     gets = server.gets()
     assert len(gets) > len(set(gets))  # shards were cut and read again
+
+
+def test_training_from_a_server_that_always_fails_stops_naming_the_shard(shard_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("GAUSSIANAD_READ_ATTEMPTS", "3")
+    monkeypatch.setenv("GAUSSIANAD_READ_BACKOFF", "0.05")
+    overrides = [f"{k}={v}" for k, v in train_data.MICRO_OVERRIDES.items()]
+    with ShardServer(shard_dir, Faults(always_503=True)) as server:
+        res = runner.invoke(train_app, ["--manifest", server.url, "--config", "tiny", "--steps", "2", "--out",
+                                        str(tmp_path / "run"), "--no-progress", *overrides, "train.num_workers=1"])
+    shards = {f"{server.url}/{sh.name}" for sh in ShardManifest.load(shard_dir).shards}
+    assert res.exit_code == 1
+    line = res.output.strip().splitlines()[-1]
+    assert line.startswith("error: unreachable after 3 tries (HTTP 503 Service Unavailable) | file: ")
+    assert line.split("| file: ", 1)[1] in shards
+    tries = [p for m, p, *_ in server.log if m == "GET" and p.endswith(".tar")]
+    assert max(tries.count(p) for p in set(tries)) == 3  # the retry budget, no more
