@@ -19,6 +19,11 @@ needs; shard order is reshuffled (seeded) each pass. Workers own disjoint slots 
 one-sample packed batches in a fixed round-robin, the training process joins them, so slot ``b`` of
 every batch is always the same stream.
 
+Shards are local paths or URLs: every stream reads them through :func:`shards.streaming.tar_samples`,
+which streams a remote shard (read ahead in a thread, the next shard while the current one is
+decoded) and reads it again from its start after a dropped connection, passing over the samples it
+already yielded, so the stream, and every rank's step count, are those of a clean read.
+
 When there are fewer shards than stream slots (ranks x workers, or ranks x batch slots), the shard
 list is repeated so that no slot is empty (an empty slot would hang DDP); slots then share shards.
 
