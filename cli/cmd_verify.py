@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Optional
 
 import typer
 
 from cli.errors import EXIT_DATA, handle_errors
+from cli.locations import LOCATION_HELP, require_path
 
 
 def verify(
-    folder: Path = typer.Argument(..., exists=True, help="Shard folder (or its manifest.json)."),
+    folder: str = typer.Argument(..., help=f"Shard folder (or its manifest.json), {LOCATION_HELP}."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Processes checking shards in parallel "
                                           "(default: all cores)."),
     images: bool = typer.Option(True, "--images/--no-images", help="Decode the JPEG pixels too (without: the CRCs "
@@ -23,6 +23,7 @@ def verify(
     from datatools.workers import default_workers
     from shards.verify import verify_shards
 
+    require_path(folder, "shard folder")
     with handle_errors():
         report = verify_shards(folder, workers=workers or default_workers(), images=images, progress=progress)
     typer.echo(report.describe(), err=not report.ok)

@@ -24,7 +24,8 @@ from typing import List, Optional
 import typer
 
 from cli.app import new_app
-from cli.errors import handle_errors, require_path
+from cli.errors import handle_errors
+from cli.locations import require_path
 from cli.overrides import key_values
 from model.config import preset_names
 from model.train.run_config import CONFIG_SUFFIXES, RunConfig, resolve_run_config
@@ -51,7 +52,8 @@ def train_command(
     overrides: Optional[List[str]] = typer.Argument(None, help="group.key=value (train.*, model.*, loss.*), on top "
                                                     "of --config"),
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
-    manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
+    manifest: Optional[str] = typer.Option(None, help="a shard manifest.json or its folder, a path or a URL "
+                                           "(http(s)://, s3://, gs://, ...) instead of --shards"),
     split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
     config: Optional[str] = typer.Option(None, help=f"a preset ({', '.join(preset_names())}) or a config file "
                                          f"({', '.join(CONFIG_SUFFIXES)}) with model, loss and train sections, "
@@ -116,7 +118,7 @@ def _train(run_config: RunConfig, shards: Optional[str], manifest: Optional[Path
 
     try:
         with handle_errors():
-            data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
+            data = resolve_data_source(shards, manifest, split)
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
                 run = TrainRun(out=out, model=run_config.model, train=run_config.train, data=data, resume=ckpt,
