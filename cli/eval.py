@@ -35,7 +35,9 @@ def eval_command(
     checkpoint: Path = typer.Option(..., help="a training checkpoint"),
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern"),
     manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
-    split: Optional[str] = typer.Option(None, help="with --manifest: the split to evaluate (default every split)"),
+    split: Optional[str] = typer.Option(None, help="with --manifest: the split to evaluate (default: the version's "
+                                        "evaluation split, val or mini_val, when the manifest holds it; else every "
+                                        "split)"),
     out: Path = typer.Option(..., help="metrics JSON to write"),
     dataroot: Optional[Path] = typer.Option(None, help="nuScenes-format dataroot: detection through the devkit's GT"),
     version: Optional[str] = typer.Option(None, help="dataroot version (default: the manifest's source version)"),
@@ -45,7 +47,9 @@ def eval_command(
     render_dir: Optional[Path] = typer.Option(None, help="folder for those pictures (default: eval_pictures "
                                               "beside --out)"),
     progress: bool = typer.Option(True, help="show a progress bar"),
-    baseline_split: str = typer.Option("train", help="the manifest split whose labels fit the input-free baselines"),
+    baseline_split: Optional[str] = typer.Option(None, help="the manifest split whose labels fit the input-free "
+                                                 "baselines (default: the version's training split, train or "
+                                                 "mini_train)"),
     baselines: bool = typer.Option(True, help="score the input-free baselines beside the model"),
     ablation: bool = typer.Option(True, help="camera ablation: score the same checkpoint with each sample's images "
                                   "swapped for another scene's and with blank images"),
@@ -53,6 +57,8 @@ def eval_command(
     """Evaluate planning, occupancy, 4D forecasting, detection and map metrics."""
     from model.data.loader import resolve_data_source
     from model.eval.evaluate import EvalConfig, evaluate, format_table, training_split_source, write_report
+    from shards.manifest import ShardManifest
+    from shards.splits import evaluation_splits
 
     if (shards is None) == (manifest is None):
         raise typer.BadParameter("give exactly one of --shards and --manifest")
@@ -61,12 +67,18 @@ def eval_command(
     if dataroot is not None and not dataroot.is_dir():
         raise typer.BadParameter(f"dataroot {dataroot} is not a folder")
     with handle_errors():
+        chosen = evaluation_splits(ShardManifest.load(manifest) if manifest is not None else None, split,
+                                   baseline_split)
+        for note in chosen.notes:
+            typer.echo(note, err=True)
+        split, baseline_split = chosen.split, chosen.baseline
         data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
         pictures = render_dir if render_dir is not None else out.parent / "eval_pictures"
         train_split = training_split_source(data, baseline_split)
         train_data = train_split if baselines else None
         if baselines and train_data is None:
-            typer.echo(f"no {baseline_split!r} split in the shards' manifest: no baselines", err=True)
+            typer.echo(f"no {baseline_split!r} split in the shards' manifest{chosen.baseline_missing}: no baselines",
+                       err=True)
         elif train_data is not None and split == baseline_split:
             typer.echo(f"evaluating the {split!r} split the baselines are fitted on: they see its labels", err=True)
         report = evaluate(EvalConfig(checkpoint, data, dataroot, version, device.value, max_samples, progress, render,

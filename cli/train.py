@@ -47,7 +47,10 @@ def train_command(
     overrides: Optional[List[str]] = typer.Argument(None, help="group.key=value (train.*, model.*, loss.*)"),
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
     manifest: Optional[Path] = typer.Option(None, help="a shard manifest.json (or its folder) instead of --shards"),
-    split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
+    split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default: the version's "
+                                        "training split, train or mini_train, or the dataroot's splits.json)"),
+    allow_eval_split: bool = typer.Option(False, "--allow-eval-split", help="allow training on the evaluation split "
+                                          "(val, mini_val) or on a split sharing a scene with it"),
     config: Preset = typer.Option(Preset.tiny, help="model preset: tiny or paper"),
     steps: Optional[int] = typer.Option(None, help="optimizer steps (same as train.steps=N)"),
     out: Path = typer.Option(..., help="run folder: metrics.jsonl, checkpoints/, tensorboard/"),
@@ -74,6 +77,8 @@ def train_command(
         raise typer.BadParameter(str(exc)) from None
     try:
         with handle_errors():
+            if manifest is not None:
+                split = _training_split(manifest, split, allow_eval_split)
             data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
@@ -87,6 +92,18 @@ def train_command(
         typer.echo(f"trained steps {summary.first_step}..{summary.steps} in {summary.seconds:.1f} s "
                    f"({summary.samples_per_s:.2f} samples/s, {summary.nonfinite_skips} non-finite steps skipped); "
                    f"last loss {summary.last_loss:.4f}; checkpoint {summary.checkpoint}")
+
+
+def _training_split(manifest: Path, split: Optional[str], allow_eval_split: bool) -> str:
+    """The split of the manifest to train on (:func:`shards.splits.training_split`); training on the
+    evaluation split without ``--allow-eval-split`` is a usage error."""
+    from shards.manifest import ShardManifest
+    from shards.splits import EvalSplitError, training_split
+
+    try:
+        return training_split(ShardManifest.load(manifest), split, allow_eval_split, where=str(manifest))
+    except EvalSplitError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--split") from None
 
 
 def main() -> None:

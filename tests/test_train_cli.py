@@ -61,9 +61,9 @@ def test_train_writes_metrics_checkpoints_and_tensorboard(trained):
 
 @pytest.mark.slow
 def test_resume_continues_to_a_larger_budget(trained, shard_dir):
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--steps", "4", "--out", str(trained), "--resume",
-                                    "--no-progress", *_overrides(), "train.batch_size=1", "train.num_workers=0",
-                                    "train.checkpoint_every=2"])
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--steps", "4", "--out",
+                                    str(trained), "--resume", "--no-progress", *_overrides(), "train.batch_size=1",
+                                    "train.num_workers=0", "train.checkpoint_every=2"])
     assert res.exit_code == 0, res.output
     assert "trained steps 3..4" in res.output
     steps = [json.loads(line)["step"] for line in (trained / "metrics.jsonl").read_text().splitlines()]

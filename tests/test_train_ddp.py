@@ -34,7 +34,8 @@ def test_two_ranks_take_the_same_steps_never_hang_and_end_identical(shard_dir, t
     out = tmp_path / "run"
     overrides = [f"{k}={v}" for k, v in train_data.MICRO_OVERRIDES.items()]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1", "--nproc_per_node", "2",
-           "-m", "cli.train", "--manifest", str(shard_dir / "manifest.json"), "--config", "tiny",
+           "-m", "cli.train", "--manifest", str(shard_dir / "manifest.json"), "--split", "all",
+           "--config", "tiny",
            "--steps", str(STEPS), "--out", str(out), "--no-progress", *overrides,
            "train.batch_size=1", "train.num_workers=0", "train.log_every=1", "train.checkpoint_every=5",
            "train.shuffle_buffer=4", "train.warmup_steps=0"]

@@ -9,7 +9,7 @@ Output layout (``out`` is the dataroot)::
     out/lidarseg/<version>/<sd_token>_lidarseg.bin     uint8 lidarseg index per point
     out/maps/<token>.png                 raster drivable area (0.1 m/px)
     out/maps/expansion/<location>.json   vector map (NuScenesMap)
-    out/synth_splits.json                {"train": [...], "val": [...]}
+    out/synth_splits.json                {"train": [...], "val": [...]} (mini_train / mini_val for v1.0-mini)
     out/truth/<scene>/<sample>.npz       analytic occupancy (semantics, flow) per keyframe
     out/truth/world.json                 the analytic description (poses, agents, map elements)
 """
@@ -29,6 +29,7 @@ from datatools.atomic_io import write_npz_atomic
 from datatools.boxes import points_in_boxes_mask
 from datatools.errors import DataError
 from datatools.geometry import make_transform, transform_points, yaw_to_matrix
+from datatools.splits import version_split_pair
 from datatools.synth.cameras import CAMERAS, render
 from datatools.synth.config import SynthConfig
 from datatools.synth.lidar import LidarScan, ego_from_lidar, scan
@@ -122,7 +123,8 @@ def generate(config: SynthConfig, out: Path, overwrite: bool = False, progress: 
     tables.write(out / version)
     n_val = config.num_val_scenes
     names = [s.name for s in world.scenes]
-    splits = {"train": names[:len(names) - n_val], "val": names[len(names) - n_val:]}
+    pair = version_split_pair(version)  # train / val; mini_train / mini_val for a world named v1.0-mini
+    splits = {pair.train: names[:len(names) - n_val], pair.eval: names[len(names) - n_val:]}
     (out / "synth_splits.json").write_text(json.dumps(splits, indent=1))
     (out / version / "splits.json").write_text(json.dumps(splits, indent=1))
     if config.truth:
