@@ -1,4 +1,4 @@
-"""`gaussianad-data`: the data commands (synth, build-occ, shard, verify, inspect, show).
+"""`gaussianad-data`: the data commands (synth, check, build-occ, shard, verify, inspect, show, score).
 
 Each sub-command lives in its own module and is a thin front end: it validates paths and options
 and calls one library function.
@@ -13,9 +13,19 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 def _register() -> None:
-    from cli import cmd_build_occ, cmd_inspect, cmd_score, cmd_shard, cmd_show, cmd_synth, cmd_verify
+    from cli import (
+        cmd_build_occ,
+        cmd_check,
+        cmd_inspect,
+        cmd_score,
+        cmd_shard,
+        cmd_show,
+        cmd_synth,
+        cmd_verify,
+    )
 
     app.command("synth")(cmd_synth.synth)
+    app.command("check")(cmd_check.check)
     app.command("show")(cmd_show.show)
     app.command("shard")(cmd_shard.shard)
     app.command("verify")(cmd_verify.verify)

@@ -28,6 +28,7 @@ from datatools.boxes import Boxes3D, from_nuscenes_size
 from datatools.classes import category_to_detection, category_to_occ
 from datatools.errors import DataError
 from datatools.geometry import quaternion_to_yaw, transform_from_pose, transform_points
+from datatools.lidarseg_files import devkit_view, lidarseg_file_report
 from datatools.records import CAMERA_CHANNELS, Annotations, CameraRecord, Keyframe, LidarSweep, SceneRecord
 
 __all__ = ["NuScenesSource", "load_points_file", "load_lidarseg_file", "Frame"]
@@ -113,14 +114,21 @@ class NuScenesSource:
                                 kind="missing_table")
         from nuscenes.nuscenes import NuScenes
 
+        self.lidarseg_files = lidarseg_file_report(self.dataroot, version)
+        # The devkit refuses a dataroot whose lidarseg files do not match its records one for one; it
+        # then loads a view without the records of the missing files, and the samples of those files
+        # build without lidarseg (each reported as missing_lidarseg, naming its file).
+        devkit_root = devkit_view(self.dataroot, version, self.lidarseg_files) \
+            if self.lidarseg_files.devkit_refuses else self.dataroot
         try:
             with contextlib.redirect_stdout(io.StringIO()):
-                self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
+                self.nusc = NuScenes(version=version, dataroot=str(devkit_root), verbose=False)
         except json.JSONDecodeError as exc:
             raise DataError(f"a nuScenes table is not valid JSON: {exc}", table_root, kind="bad_table") from None
         except AssertionError as exc:
             raise DataError(f"the devkit refused the dataroot: {exc}", table_root, kind="bad_table") from None
-        self._lidarseg_by_sd = {rec["sample_data_token"]: rec for rec in getattr(self.nusc, "lidarseg", [])}
+        records = json.loads((table_root / "lidarseg.json").read_text()) if self.lidarseg_files.has_table else []
+        self._lidarseg_by_sd = {rec["sample_data_token"]: rec for rec in records}
         self._maps: dict = {}
 
     # ----------------------------------------------------------------------------------- scenes
@@ -263,6 +271,11 @@ class NuScenesSource:
         if frame == "global":
             return sweep.global_from_lidar
         raise ValueError(f"unknown frame {frame!r}: use 'lidar', 'ego', 'global' or a 4x4 target_from_global")
+
+    def has_lidarseg_record(self, lidar_token: str) -> bool:
+        """Whether ``lidarseg.json`` has a record for this LiDAR ``sample_data`` token (its file may be missing:
+        :attr:`lidarseg_files`)."""
+        return lidar_token in self._lidarseg_by_sd
 
     def lidarseg(self, keyframe: Keyframe, num_points: Optional[int] = None) -> Optional[np.ndarray]:
         """lidarseg indices ``(N,)`` uint8 of the keyframe scan, or None when the sample has none."""
