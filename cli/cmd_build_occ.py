@@ -93,6 +93,9 @@ def build_occ(
                                extras=extras, strict=strict)
     except BuildOptionError as exc:
         raise typer.BadParameter(exc.reason, param_hint=_FLAGS.get(exc.field, exc.field)) from None
+    if ray_address and workers is not None:
+        typer.echo(f"note: --workers {workers} is ignored with --ray-address: the cluster runs one scene per CPU it "
+                   "has", err=True)
     changes: dict[str, object] = {"mode": mode.value}
     if semantic_max_distance is not None:
         changes["semantic_max_distance"] = semantic_max_distance

@@ -96,3 +96,14 @@ def test_generator_settings_reach_the_recorded_config(synth_root, tmp_path):
     assert recorded == dataclasses.replace(OccConfig(), semantic_max_distance=2.0, box_scale=1.25,
                                            ego_half_extent=(2.5, 2.5, 3.0),
                                            heights=dataclasses.replace(OccConfig().heights, recover=False))
+
+
+def test_workers_with_a_ray_address_is_said_to_be_ignored(tmp_path):
+    result = runner.invoke(app, ["build-occ", "--dataroot", str(tmp_path), "--version", "v1.0-mini", "--out",
+                                 str(tmp_path / "out"), "--no-progress", "--executor", "ray", "--ray-address",
+                                 "ray://head:10001", "--workers", "3"])
+    assert "--workers 3 is ignored with --ray-address" in result.stderr
+    assert result.exit_code == 1 and "version folder 'v1.0-mini' not found" in result.stderr  # before any cluster
+    result = runner.invoke(app, ["build-occ", "--dataroot", str(tmp_path), "--version", "v1.0-mini", "--out",
+                                 str(tmp_path / "out"), "--no-progress", "--executor", "ray", "--workers", "3"])
+    assert "ignored" not in result.stderr and result.exit_code == 1
