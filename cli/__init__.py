@@ -1,4 +1,4 @@
-"""The console apps: ``gaussianad-data`` (:mod:`cli.data`: synth, build-occ, shard, verify, inspect,
+"""The console apps: ``gaussianad-data`` (:mod:`cli.data`: synth, check, build-occ, shard, verify, inspect,
 show, score), ``gaussianad-train`` (:mod:`cli.train`) and ``gaussianad-eval`` (:mod:`cli.eval`).
 
 Every command reports a failure the same way (:mod:`cli.errors`): one line ``error: <what is wrong>
@@ -9,8 +9,9 @@ code  meaning
 ====  =====================================================================================
 0     success
 1     bad input data (``DataError``: a file missing, corrupt or inconsistent); also a run that
-      ends with failures it reports: ``verify`` found a bad shard, ``build-occ`` had a failed
-      scene (or, with ``--strict``, any problem), ``build-occ --executor ray`` without Ray
+      ends with failures it reports: ``check`` found the default path cannot run, ``verify``
+      found a bad shard, ``build-occ`` had a failed scene (or, with ``--strict``, any problem),
+      ``build-occ --executor ray`` without Ray
 2     usage error, from click / typer: an unknown option, a value not among the choices (the
       message lists them), a bad number, a path that does not exist, an unknown override key
 3     ``gaussianad-train`` only: training diverged (more non-finite steps than
