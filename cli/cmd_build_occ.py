@@ -30,6 +30,7 @@ class Export(str, Enum):
     """``--export``: the values of ``labels.scene_task.EXPORTS``."""
 
     surroundocc = "surroundocc"
+    occ3d = "occ3d"
 
 
 _FLAGS = {"split": "--split", "scenes": "--scenes", "workers": "--workers", "executor": "--executor",
@@ -75,7 +76,8 @@ def build_occ(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over keyframes."),
     settings: Optional[list[str]] = typer.Option(None, "--set", help="A generator setting KEY=VALUE (repeatable), "
                                                  "keys as in the manifest's config, e.g. heights.recover=false, "
-                                                 "box_scale=1.2; applied after --mode and --semantic-max-distance."),
+                                                 "box_scale=1.2, grid=occ3d (Occ3D-nuScenes' 0.4 m grid); applied "
+                                                 "after --mode and --semantic-max-distance."),
 ) -> None:
     """Build SurroundOcc-quality semantic occupancy labels from multi-frame LiDAR and boxes."""
     from labels.build import BuildOptionError, BuildOptions
@@ -105,7 +107,10 @@ def build_occ(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     with handle_errors(RuntimeError):  # RuntimeError: the ray executor without Ray installed
-        summary = run(config, dataroot, version, out, options, progress=progress)
+        try:
+            summary = run(config, dataroot, version, out, options, progress=progress)
+        except BuildOptionError as exc:  # an export the settings cannot give (occ3d off Occ3D's grid)
+            raise typer.BadParameter(exc.reason, param_hint=_FLAGS.get(exc.field, exc.field)) from None
     typer.echo(str(summary))
     if not summary.ok:
         raise typer.Exit(EXIT_DATA)

@@ -61,6 +61,7 @@ def train_command(
     """Train for a step budget; write RUN/metrics.jsonl, RUN/checkpoints/ and TensorBoard events."""
     from model.config import build_config
     from model.data.loader import resolve_data_source
+    from model.label_grid import follow_label_grid
     from model.train.distributed import shutdown
     from model.train.loop import TrainRun, resolve_resume, train
     from model.train.train_config import build_train_config, preset_train_config
@@ -82,6 +83,7 @@ def train_command(
             data = resolve_data_source(shards, str(manifest) if manifest is not None else None, split)
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
+                model_cfg = follow_label_grid(model_cfg, data.grid, model_over)  # the shards' grid, unless set
                 run = TrainRun(out=out, model=model_cfg, train=train_cfg, data=data, resume=ckpt, progress=progress)
             except ValueError as exc:
                 raise typer.BadParameter(str(exc)) from None

@@ -129,6 +129,13 @@ def apply_overrides(cfg: Any, overrides: Mapping[str, Any] | None, what: str = "
             last = depth == len(parts) - 1
             if not last and not dataclasses.is_dataclass(current):
                 raise ValueError(f"{what} key {shown!r}: {part!r} is a {hint} value, it has no sub-keys")
+            if last and dataclasses.is_dataclass(current) and isinstance(value, str) and hasattr(type(current),
+                                                                                               "named"):
+                try:  # a group with named values (a grid: "occ3d") takes a name for all its fields at once
+                    named = type(current).named(value.strip())
+                except ValueError as exc:
+                    raise ValueError(f"{what} key {shown!r}: {exc}") from None
+                value = {f.name: getattr(named, f.name) for f in dataclasses.fields(named)}
             if last and dataclasses.is_dataclass(current):
                 if not isinstance(value, Mapping):
                     sub = ", ".join(_fields(current, fixed, path + (part,)))

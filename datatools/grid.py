@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GridSpec", "DEFAULT_GRID", "SURROUNDOCC_GRID", "OCC3D_GRID"]
+__all__ = ["GridSpec", "DEFAULT_GRID", "SURROUNDOCC_GRID", "OCC3D_GRID", "NAMED_GRIDS"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,18 @@ class GridSpec:
         if len(r) != 6:
             raise ValueError(f"point_cloud_range needs 6 values, got {r}")
         return cls(tuple(r[:3]), tuple(r[3:]), (voxel_size,) * 3)  # type: ignore[arg-type]
+
+    @classmethod
+    def named(cls, name: str) -> GridSpec:
+        """A grid of :data:`NAMED_GRIDS` by name (``default``, ``occ3d``), so that a setting such as
+        ``grid=occ3d`` or ``model.label_grid=occ3d`` names it in one word.
+
+        Raises:
+            ValueError: an unknown name (the message lists the known ones).
+        """
+        if name not in NAMED_GRIDS:
+            raise ValueError(f"unknown grid name {name!r} (known: {', '.join(NAMED_GRIDS)})")
+        return NAMED_GRIDS[name]
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -140,3 +152,7 @@ voxels, shape ``(200, 200, 16)``; the grid of the SurroundOcc export."""
 
 OCC3D_GRID = GridSpec((-40.0, -40.0, -1.0), (40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
 """Occ3D-nuScenes' grid: ``[-40, -40, -1, 40, 40, 5.4]`` m, 0.4 m voxels, shape ``(200, 200, 16)``."""
+
+NAMED_GRIDS: dict[str, GridSpec] = {"default": DEFAULT_GRID, "occ3d": OCC3D_GRID}
+"""The ego-frame label grids a setting can name (``build-occ --set grid=occ3d``); SurroundOcc's is
+LiDAR-frame, an export's grid only, and not among them."""

@@ -26,6 +26,8 @@ from datatools.errors import DataError
 from datatools.nuscenes_source import NuScenesSource
 from labels.config import OccConfig
 from labels.executors import EXECUTORS, run_inline, run_process_pool, run_ray
+from labels.export_occ3d import EXPORT_NAME as OCC3D
+from labels.export_occ3d import grid_problem
 from labels.export_surroundocc import EXPORT_NAME
 from labels.manifest import code_version, manifest_dict, read_scene_record, write_manifest
 from labels.resume import source_key, store_lock
@@ -91,7 +93,8 @@ class BuildOptions:
         executor: one of :data:`labels.executors.EXECUTORS`: ``process`` (local pool) or ``ray``.
         ray_address: the Ray cluster to join (only with ``executor="ray"``); None: start a local one.
         exports: extra formats from :data:`labels.scene_task.EXPORTS`, e.g. ``("surroundocc",)``;
-            stored sorted and without duplicates (it is part of the build key).
+            stored sorted and without duplicates (it is part of the build key). ``occ3d`` needs
+            ``extras`` (its masks) and labels on Occ3D's grid (checked by :func:`build_occ`).
         keyframe_limit: only the first N >= 1 keyframes of each scene (quick looks, benchmarks);
             None: every keyframe.
         extras: also build the label groups beside occupancy (masks, flow, future, trajectories,
@@ -120,6 +123,9 @@ class BuildOptions:
         unknown = [e for e in exports if e not in EXPORTS]
         if unknown:
             raise BuildOptionError("exports", f"has unknown export(s) {unknown}; known: {EXPORTS}")
+        if OCC3D in exports and not self.extras:
+            raise BuildOptionError("exports", "occ3d writes the visibility masks beside the classes: it needs the "
+                                   "label groups beside occupancy (drop --no-extras)")
         object.__setattr__(self, "exports", exports)
         if self.scenes is not None:
             object.__setattr__(self, "scenes", _names("scenes", self.scenes))
@@ -245,11 +251,15 @@ def build_occ(config: OccConfig, dataroot: Path | str, version: str, out: Path |
     Raises:
         DataError: the dataset cannot be opened, a requested scene or split does not exist, or
             another run is writing the store (:func:`labels.resume.store_lock`).
+        BuildOptionError: an export the configuration cannot give (``occ3d`` off Occ3D's grid).
         TypeError: ``options`` is not a :class:`BuildOptions`.
     """
     t_start = time.perf_counter()
     if not isinstance(options, BuildOptions):
         raise TypeError(f"options must be a BuildOptions, got {type(options).__name__}")
+    problem = grid_problem(config.grid) if OCC3D in options.exports else None
+    if problem:
+        raise BuildOptionError("exports", problem)
     out = Path(out)
     src = NuScenesSource(dataroot, version)
     register_source(src)

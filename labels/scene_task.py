@@ -46,7 +46,10 @@ from datatools.records import Keyframe
 from datatools.supervision import OCC_UNKNOWN, SUPERVISION_FLAGS
 from labels.aggregate import KeyframeBoxes, SceneAggregate, aggregate_scene, static_rays
 from labels.config import OccConfig
-from labels.export_surroundocc import EXPORT_NAME, surroundocc_array, surroundocc_path
+from labels.export_occ3d import EXPORT_NAME as OCC3D
+from labels.export_occ3d import occ3d_arrays, occ3d_path
+from labels.export_surroundocc import EXPORT_NAME as SURROUNDOCC
+from labels.export_surroundocc import surroundocc_array, surroundocc_path
 from labels.extras import (
     EXTRA_FILES,
     EXTRA_FLAGS,
@@ -65,7 +68,7 @@ __all__ = ["SceneTask", "SampleResult", "SceneTiming", "SceneResult", "run_scene
 
 SCENE_RECORD = "scene.json"
 LABELS_FILE = Occupancy.GROUP.file
-EXPORTS: tuple[str, ...] = (EXPORT_NAME,)
+EXPORTS: tuple[str, ...] = (SURROUNDOCC, OCC3D)
 
 _SOURCES: dict = {}
 
@@ -282,6 +285,7 @@ def run_scene_task(task: SceneTask, on_keyframe: Optional[Callable[[], None]] = 
     key = build_key(task.config, task.exports, task.keyframe_limit, task.extras, task.source_key)
     scene_dir = Path(task.out) / task.scene
     remove_stale_temporaries(scene_dir)
+    remove_stale_temporaries(occ3d_path(task.out, task.scene, "-").parent.parent)  # its Occ3D export
     try:
         return _run(task, key, scene_dir, t_start, on_keyframe)
     except DataError as err:
@@ -444,9 +448,9 @@ def _label(task: SceneTask, surface: KeyframeSurface, static: StaticLabels) -> _
     kf = surface.keyframe.keyframe
     semantics = label_keyframe(surface, static, task.config)
     exported = {}
-    if EXPORT_NAME in task.exports:
+    if SURROUNDOCC in task.exports:
         lidar_from_ego = invert_transform(kf.ego_from_lidar)
-        exported[EXPORT_NAME] = surroundocc_array(label_keyframe(surface, static, task.config, lidar_from_ego,
+        exported[SURROUNDOCC] = surroundocc_array(label_keyframe(surface, static, task.config, lidar_from_ego,
                                                                  SURROUNDOCC_GRID))
     return _Labelled(kf, semantics, exported)
 
@@ -499,7 +503,7 @@ def _write_sample(task: SceneTask, scene_dir: Path, lab: _Labelled, extras: Keyf
     for stem in EXTRA_FILES:  # a group not built this time leaves no file from an earlier run
         if stem not in extras.files:
             (sample_dir / f"{stem}.npz").unlink(missing_ok=True)
-    return _write_exports(task, kf, lab.exports)
+    return _write_exports(task, lab, extras)
 
 
 def _sample_result(task: SceneTask, agg: SceneAggregate, lab: _Labelled, flags: dict, reasons: dict,
@@ -513,15 +517,30 @@ def _sample_result(task: SceneTask, agg: SceneAggregate, lab: _Labelled, flags: 
                         agg.heights.at(kf.lidar.timestamp))
 
 
-def _write_exports(task: SceneTask, kf: Keyframe, exported: dict) -> dict:
-    """Write a keyframe's export arrays (``.npy``, named after its LiDAR file); returns export name ->
-    path relative to the store root."""
-    export_paths = {}
-    for name, array in exported.items():
-        path = surroundocc_path(task.out, kf.lidar.path)
-        write_npy_atomic(path, array)
-        export_paths[name] = path.relative_to(task.out).as_posix()
-    return export_paths
+def _write_surroundocc(task: SceneTask, lab: _Labelled, extras: KeyframeExtras) -> Path:
+    """SurroundOcc's ``(N, 4)`` ``.npy``, named after the keyframe's LiDAR file (:mod:`labels.export_surroundocc`)."""
+    path = surroundocc_path(task.out, lab.keyframe.lidar.path)
+    write_npy_atomic(path, lab.exports[SURROUNDOCC])
+    return path
+
+
+def _write_occ3d(task: SceneTask, lab: _Labelled, extras: KeyframeExtras) -> Path:
+    """Occ3D's ``gts/<scene>/<token>/labels.npz`` from the native grid and its masks (:mod:`labels.export_occ3d`)."""
+    path = occ3d_path(task.out, task.scene, lab.keyframe.token)
+    masks = extras.label_arrays
+    write_npz_atomic(path, occ3d_arrays(lab.semantics, masks.get("mask_lidar"), masks.get("mask_camera")))
+    return path
+
+
+_EXPORT_WRITERS: dict[str, Callable[[SceneTask, _Labelled, KeyframeExtras], Path]] = {
+    SURROUNDOCC: _write_surroundocc, OCC3D: _write_occ3d}
+"""The writer of each export of :data:`EXPORTS`: it writes one keyframe's file and returns its path."""
+
+
+def _write_exports(task: SceneTask, lab: _Labelled, extras: KeyframeExtras) -> dict:
+    """Write a keyframe's file of every export the task asks for; returns export name -> path relative
+    to the store root."""
+    return {name: _EXPORT_WRITERS[name](task, lab, extras).relative_to(task.out).as_posix() for name in task.exports}
 
 
 def _extras_not_built() -> KeyframeExtras:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from datatools.errors import DataError
+from datatools.grid import GridSpec
 from datatools.label_groups import Occupancy
 from labels.quality import QualityCounts, QualityScore, count_labels
 
@@ -45,9 +47,13 @@ def score_store(labels: Path | str, truth: Path | str, progress: bool = True) ->
 
     Both hold ``semantics`` uint8 grids of the same shape in the keyframe's ego frame.
     Raises:
-        DataError: no labelled keyframe at all, or a truth grid of another shape (names the file).
+        DataError: no labelled keyframe at all, or a truth grid of another shape (names the file), or
+            of the same shape on another range or voxel (the default and Occ3D's grids are both
+            200 x 200 x 16): the label store's ``manifest.json`` and the truth's ``world.json``
+            record them.
     """
     labels, truth = Path(labels), Path(truth)
+    _check_same_grid(labels, truth)
     files = sorted(labels.glob(f"*/*/{Occupancy.GROUP.file}"))
     if not files:
         raise DataError(f"no {Occupancy.GROUP.file} found in the label store", labels, kind="empty_label_store")
@@ -70,3 +76,20 @@ def score_store(labels: Path | str, truth: Path | str, progress: bool = True) ->
         total = total + count_labels(pred, true)
         scored += 1
     return StoreScore(total.score(), scored, tuple(missing))
+
+
+def _grid_of(path: Path) -> GridSpec | None:
+    """The ``grid`` a label-store manifest or a truth ``world.json`` records, or None without one."""
+    try:
+        doc = json.loads(path.read_text())
+        return GridSpec.from_dict(doc["grid"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _check_same_grid(labels: Path, truth: Path) -> None:
+    built, true = _grid_of(labels / "manifest.json"), _grid_of(truth / "world.json")
+    if built is not None and true is not None and built != true:
+        raise DataError(f"the truth is on the grid {true.point_cloud_range} m at {true.voxel_size} m, the labels on "
+                        f"{built.point_cloud_range} m at {built.voxel_size} m: generate the truth on the label grid "
+                        "(SynthConfig.truth_grid) or build on the truth's", truth / "world.json", kind="grid_mismatch")

@@ -23,7 +23,7 @@ runner = CliRunner()
     ({"workers": True}, "workers"),
     ({"keyframe_limit": 0}, "keyframe_limit"),
     ({"keyframe_limit": -3}, "keyframe_limit"),
-    ({"exports": ("occ3d",)}, "exports"),
+    ({"exports": ("kitti",)}, "exports"),
     ({"exports": "surroundocc"}, "exports"),
     ({"scenes": "scene-0001"}, "scenes"),
     ({"scenes": ("scene-0001", "")}, "scenes"),

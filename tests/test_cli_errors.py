@@ -87,8 +87,8 @@ def test_handle_errors_codes(capsys):
      ("default", "faithful")),
     (data_app, ["build-occ", "--dataroot", "{tmp}", "--version", "v", "--executor", "dask"], "--executor",
      ("process", "ray")),
-    (data_app, ["build-occ", "--dataroot", "{tmp}", "--version", "v", "--export", "occ3d"], "--export",
-     ("surroundocc",)),
+    (data_app, ["build-occ", "--dataroot", "{tmp}", "--version", "v", "--export", "kitti"], "--export",
+     ("surroundocc", "occ3d")),
     (train_app, ["--config", "huge"], "--config", ("tiny", "paper")),
     (eval_app, ["--checkpoint", "{tmp}/c.pt", "--device", "tpu"], "--device", ("auto", "cpu", "cuda")),
 ])
