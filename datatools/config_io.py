@@ -14,8 +14,9 @@ One rule set for every configuration (:mod:`model.config`, :mod:`model.train.tra
 
 A dotted override names a field by its path (``model.grid.voxel_size``). All overrides of one
 dataclass are applied together, so fields that are only valid in combination (a grid's range and
-voxel size) can be changed at once; a group may also be given a mapping of its fields. An unknown
-key is an error that lists the keys that exist at that level.
+voxel size) can be changed at once; a group may also be given a mapping of its fields, or, when its
+class has a ``named`` constructor (``GridSpec.named``), a name (``grid=occ3d``). An unknown key is an
+error that lists the keys that exist at that level.
 """
 
 from __future__ import annotations
