@@ -26,7 +26,8 @@ from datatools.errors import DataError
 __all__ = ["LidarsegFiles", "lidarseg_file_report", "devkit_view", "DEVKIT_VIEW_ROOT"]
 
 DEVKIT_VIEW_ROOT = Path(tempfile.gettempdir()) / "gaussianad-devkit-views"
-"""Where :func:`devkit_view` keeps its views (one folder per dataroot, version and set of missing files)."""
+"""Where :func:`devkit_view` keeps its views (one folder per dataroot, version, set of missing files and
+``lidarseg.json``)."""
 
 
 @dataclass(frozen=True)
@@ -96,14 +97,16 @@ def devkit_view(dataroot: Path | str, version: str, report: LidarsegFiles) -> Pa
     Every entry of ``dataroot`` is linked, except ``<version>/`` (a folder linking each table but
     ``lidarseg.json``, which is a copy keeping only the records whose file exists) and
     ``lidarseg/`` (``lidarseg/<version>/`` links only those files). Built once per dataroot,
-    version and set of missing files, atomically (concurrent workers share it).
+    version, set of missing files and state of ``lidarseg.json``, atomically (concurrent workers
+    share it).
 
     Returns:
         The view's root, to pass to ``NuScenes(dataroot=...)``; file paths of the project keep the
         real dataroot.
     """
     dataroot = Path(dataroot).resolve()
-    key = json.dumps([str(dataroot), version, report.missing, report.stray])
+    table = (dataroot / version / "lidarseg.json").stat()
+    key = json.dumps([str(dataroot), version, report.missing, report.stray, table.st_size, table.st_mtime_ns])
     view = DEVKIT_VIEW_ROOT / hashlib.sha256(key.encode()).hexdigest()[:16]
     if (view / version / "lidarseg.json").is_file():
         return view

@@ -154,3 +154,14 @@ def test_the_real_fixtures(realdata_dir):
     res = runner.invoke(app, ["check", "--dataroot", str(realdata_dir / "nuscenes-keyframe"), "--version",
                               "v1.0-mini", "--no-progress"])
     assert res.exit_code == 1 and "training split 'mini_train'" in res.output
+
+
+def test_a_stray_lidarseg_file_is_named_and_ignored(world):
+    stray = world / "lidarseg" / SYNTH_VERSION / "0123_lidarseg.bin"
+    stray.write_bytes(b"\0" * 4)
+    seg = check_dataroot(world, SYNTH_VERSION, progress=False).finding("lidarseg")
+    assert seg.status == "partial" and seg.files == (f"lidarseg/{SYNTH_VERSION}/0123_lidarseg.bin",)
+    assert "stray" in seg.what and "label files but" in seg.cost
+    src = NuScenesSource(world, SYNTH_VERSION)  # loads: the view leaves the stray file out
+    kf = src.keyframes(src.scenes()[0])[0]
+    assert src.lidarseg(kf) is not None
