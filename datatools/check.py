@@ -380,8 +380,8 @@ def _estimates(keyframes: int, workers: int, image_bytes: float, tables_mib: flo
     build = Estimate("build-occ", keyframes, workers, wall, keyframes * costs.keyframe_cpu_s,
                      workers * (costs.worker_peak_mib + tables_mib), keyframes * costs.label_bytes,
                      f"{costs.occupancy_cpu_s} CPU s occupancy + {costs.extras_cpu_s} CPU s other groups per "
-                     f"keyframe, {costs.worker_peak_mib:.0f} MiB per worker + {tables_mib:.0f} MiB of devkit tables "
-                     f"measured here, {costs.label_bytes / 1e3:.0f} kB of labels per keyframe; docs/benchmarks.md")
+                     f"keyframe, {costs.worker_peak_mib:.0f} MiB per worker + {tables_mib:.0f} MiB for the devkit and its "
+                     f"tables measured here, {costs.label_bytes / 1e3:.0f} kB of labels per keyframe; docs/benchmarks.md")
     shard_bytes = keyframes * (image_bytes + costs.label_bytes)
     shard_s = shard_bytes / 1e6 / costs.shard_mb_s
     shard = Estimate("shard", keyframes, 1, shard_s, shard_s, costs.shard_peak_mib + tables_mib, shard_bytes,
@@ -430,8 +430,8 @@ def check_dataroot(dataroot: Path | str, version: str, *, workers: int = 1, prog
     tables_mib = max(0.0, _peak_rss_mib() - before)
     scenes = src.scenes()
     tokens = [t for rec in scenes for t in rec.sample_tokens]
-    findings: list[Finding] = [Finding("devkit", "ok", f"tables loaded in {time.perf_counter() - t0:.1f} s, "
-                                       f"{tables_mib:.0f} MiB")]
+    findings: list[Finding] = [Finding("devkit", "ok", f"tables loaded in {time.perf_counter() - t0:.1f} s and "
+                                       f"{tables_mib:.0f} MiB (the devkit's import included)")]
     findings.append(_lidarseg(src, tokens))
     findings.append(_sweeps(src, scenes, progress))
     camera_finding, image_bytes = _cameras(src, tokens, progress)
