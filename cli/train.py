@@ -54,7 +54,10 @@ def train_command(
     shards: Optional[str] = typer.Option(None, help="shard URLs or a brace pattern, e.g. 'S/train-{000000..000123}.tar'"),
     manifest: Optional[str] = typer.Option(None, help="a shard manifest.json or its folder, a path or a URL "
                                            "(http(s)://, s3://, gs://, ...) instead of --shards"),
-    split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default every split)"),
+    split: Optional[str] = typer.Option(None, help="with --manifest: the split to train on (default: the version's "
+                                        "training split, train or mini_train, or the dataroot's splits.json)"),
+    allow_eval_split: bool = typer.Option(False, "--allow-eval-split", help="allow training on the evaluation split "
+                                          "(val, mini_val) or on a split sharing a scene with it"),
     config: Optional[str] = typer.Option(None, help=f"a preset ({', '.join(preset_names())}) or a config file "
                                          f"({', '.join(CONFIG_SUFFIXES)}) with model, loss and train sections, "
                                          "e.g. a run's RUN/config.json (default: tiny; with --resume, the run's "
@@ -93,7 +96,7 @@ def train_command(
         raise typer.BadParameter("give exactly one of --shards and --manifest")
     require_path(manifest, "--manifest")
     require_path(resume_from, "--resume-from")
-    _train(run_config, shards, manifest, split, out, resume, resume_from, progress)
+    _train(run_config, model_over, shards, manifest, split, allow_eval_split, out, resume, resume_from, progress)
 
 
 def _resumed_run_folder(resume: Path, out: Optional[Path], resume_from: Optional[Path]) -> Path:
@@ -109,19 +112,25 @@ def _resumed_run_folder(resume: Path, out: Optional[Path], resume_from: Optional
     return resume
 
 
-def _train(run_config: RunConfig, shards: Optional[str], manifest: Optional[Path], split: Optional[str], out: Path,
-           resume: Optional[Path], resume_from: Optional[Path], progress: bool) -> None:
-    """Resolve the shards and the checkpoint, train, and print the summary (rank 0)."""
+def _train(run_config: RunConfig, model_over: dict[str, str], shards: Optional[str], manifest: Optional[str],
+           split: Optional[str], allow_eval_split: bool, out: Path, resume: Optional[Path], resume_from: Optional[Path],
+           progress: bool) -> None:
+    """Resolve the shards, the split and the checkpoint, train, and print the summary (rank 0)."""
     from model.data.loader import resolve_data_source
+    from model.label_grid import follow_label_grid
     from model.train.distributed import shutdown
     from model.train.loop import ResumeMismatch, TrainRun, resolve_resume, train
 
     try:
         with handle_errors():
+            if manifest is not None:
+                split = _training_split(manifest, split, allow_eval_split)
             data = resolve_data_source(shards, manifest, split)
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
-                run = TrainRun(out=out, model=run_config.model, train=run_config.train, data=data, resume=ckpt,
+                # the shards' label grid, unless the configuration sets one
+                model_cfg = follow_label_grid(run_config.model, data.grid, model_over)
+                run = TrainRun(out=out, model=model_cfg, train=run_config.train, data=data, resume=ckpt,
                                progress=progress)
             except ValueError as exc:
                 raise typer.BadParameter(str(exc)) from None
@@ -135,6 +144,18 @@ def _train(run_config: RunConfig, shards: Optional[str], manifest: Optional[Path
         typer.echo(f"trained steps {summary.first_step}..{summary.steps} in {summary.seconds:.1f} s "
                    f"({summary.samples_per_s:.2f} samples/s, {summary.nonfinite_skips} non-finite steps skipped); "
                    f"last loss {summary.last_loss:.4f}; checkpoint {summary.checkpoint}")
+
+
+def _training_split(manifest: str, split: Optional[str], allow_eval_split: bool) -> str:
+    """The split of the manifest to train on (:func:`shards.splits.training_split`); training on the
+    evaluation split without ``--allow-eval-split`` is a usage error."""
+    from shards.manifest import ShardManifest
+    from shards.splits import EvalSplitError, training_split
+
+    try:
+        return training_split(ShardManifest.load(manifest), split, allow_eval_split, where=str(manifest))
+    except EvalSplitError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--split") from None
 
 
 def main() -> None:

@@ -14,8 +14,9 @@ One rule set for every configuration (:mod:`model.config`, :mod:`model.train.tra
 
 A dotted override names a field by its path (``model.grid.voxel_size``). All overrides of one
 dataclass are applied together, so fields that are only valid in combination (a grid's range and
-voxel size) can be changed at once; a group may also be given a mapping of its fields. An unknown
-key is an error that lists the keys that exist at that level.
+voxel size) can be changed at once; a group may also be given a mapping of its fields, or, when its
+class has a ``named`` constructor (``GridSpec.named``), a name (``grid=occ3d``). An unknown key is an
+error that lists the keys that exist at that level.
 """
 
 from __future__ import annotations
@@ -129,6 +130,13 @@ def apply_overrides(cfg: Any, overrides: Mapping[str, Any] | None, what: str = "
             last = depth == len(parts) - 1
             if not last and not dataclasses.is_dataclass(current):
                 raise ValueError(f"{what} key {shown!r}: {part!r} is a {hint} value, it has no sub-keys")
+            if last and dataclasses.is_dataclass(current) and isinstance(value, str) and hasattr(type(current),
+                                                                                               "named"):
+                try:  # a group with named values (a grid: "occ3d") takes a name for all its fields at once
+                    named = type(current).named(value.strip())
+                except ValueError as exc:
+                    raise ValueError(f"{what} key {shown!r}: {exc}") from None
+                value = {f.name: getattr(named, f.name) for f in dataclasses.fields(named)}
             if last and dataclasses.is_dataclass(current):
                 if not isinstance(value, Mapping):
                     sub = ", ".join(_fields(current, fixed, path + (part,)))

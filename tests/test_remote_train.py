@@ -32,7 +32,7 @@ def shard_dir(tmp_path_factory) -> Path:
 
 def _train(manifest: str, out: Path) -> list[dict]:
     overrides = [f"{k}={v}" for k, v in train_data.MICRO_OVERRIDES.items()]
-    res = runner.invoke(train_app, ["--manifest", manifest, "--config", "tiny", "--steps", str(STEPS), "--out",
+    res = runner.invoke(train_app, ["--manifest", manifest, "--split", "all", "--config", "tiny", "--steps", str(STEPS), "--out",
                                     str(out), "--no-progress", *overrides, "train.batch_size=2",
                                     "train.num_workers=1", "train.deterministic=true", "train.log_every=1",
                                     "train.checkpoint_every=1000"])
@@ -96,7 +96,7 @@ def test_two_ddp_ranks_through_dropped_connections_take_the_same_steps(shard_dir
     overrides = [f"{k}={v}" for k, v in train_data.MICRO_OVERRIDES.items()]
     with ShardServer(shard_dir, Faults(cut_after=30_000)) as server:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1", "--nproc_per_node",
-               "2", "-m", "cli.train", "--manifest", f"{server.url}/manifest.json", "--config", "tiny", "--steps",
+               "2", "-m", "cli.train", "--manifest", f"{server.url}/manifest.json", "--split", "all", "--config", "tiny", "--steps",
                str(STEPS), "--out", str(out), "--no-progress", *overrides, "train.batch_size=1",
                "train.num_workers=0", "train.log_every=1", "train.checkpoint_every=1000"]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "GAUSSIANAD_READ_BACKOFF": "0.01"}
@@ -114,7 +114,7 @@ def test_training_from_a_server_that_always_fails_stops_naming_the_shard(shard_d
     monkeypatch.setenv("GAUSSIANAD_READ_BACKOFF", "0.05")
     overrides = [f"{k}={v}" for k, v in train_data.MICRO_OVERRIDES.items()]
     with ShardServer(shard_dir, Faults(always_503=True)) as server:
-        res = runner.invoke(train_app, ["--manifest", server.url, "--config", "tiny", "--steps", "2", "--out",
+        res = runner.invoke(train_app, ["--manifest", server.url, "--split", "all", "--config", "tiny", "--steps", "2", "--out",
                                         str(tmp_path / "run"), "--no-progress", *overrides, "train.num_workers=1"])
     shards = {f"{server.url}/{sh.name}" for sh in ShardManifest.load(shard_dir).shards}
     assert res.exit_code == 1

@@ -69,7 +69,7 @@ def test_resume_continues_an_interrupted_run(trained, shard_dir, tmp_path):
     shutil.copy(trained / "checkpoints" / "step-00000002.pt", run / "checkpoints")
     for name in ("config.json", "metrics.jsonl"):
         shutil.copy(trained / name, run)
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--resume", str(run), "--no-progress"])
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--resume", str(run), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "trained steps 2..3" in res.output
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]

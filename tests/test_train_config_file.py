@@ -30,7 +30,7 @@ def shard_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def first_run(shard_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("first_run")
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--config", "tiny", "--steps", "2", "--out", str(out),
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--config", "tiny", "--steps", "2", "--out", str(out),
                                     "--no-progress", *RUN_OVERRIDES])
     assert res.exit_code == 0, res.output
     return out
@@ -48,7 +48,7 @@ def _printed(*args: str) -> dict:
 
 def test_a_run_repeats_from_its_own_record(first_run, shard_dir, tmp_path):
     # the record holds the micro model and the train overrides: nothing is typed again
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--config", str(first_run / "config.json"),
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--config", str(first_run / "config.json"),
                                     "--out", str(tmp_path / "again"), "--no-progress"])
     assert res.exit_code == 0, res.output
     first, again = (json.loads((run / "config.json").read_text()) for run in (first_run, tmp_path / "again"))
@@ -59,19 +59,19 @@ def test_a_run_repeats_from_its_own_record(first_run, shard_dir, tmp_path):
 
 def test_resume_reads_the_run_record_and_refuses_a_changed_schedule(first_run, shard_dir, tmp_path):
     # no --config and no overrides: the run's own configuration, so the checkpoint matches
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--resume", str(first_run), "--no-progress"])
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--resume", str(first_run), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "trained steps 2..2" in res.output
     # more steps would stretch the cosine schedule the run followed: refused, naming the field
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--resume", str(first_run), "--steps", "3",
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--resume", str(first_run), "--steps", "3",
                                     "--no-progress"])
     assert res.exit_code == 2, res.output
     assert "train.steps is 3, the checkpoint's 2" in res.stderr and "schedule" in res.stderr
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--resume", str(first_run), "--no-progress",
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--resume", str(first_run), "--no-progress",
                                     "train.warmup_steps=1"])
     assert res.exit_code == 2 and "train.warmup_steps is 1" in res.stderr, res.output
     # a field that may change on resume is accepted
-    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--resume", str(first_run), "--no-progress",
+    res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--resume", str(first_run), "--no-progress",
                                     "train.log_every=5"])
     assert res.exit_code == 0, res.output
 
