@@ -149,6 +149,10 @@ class LifterConfig:
         init_opacity: opacity of a lifted Gaussian before training (its residual starts at 0).
         ground_prior_width: > 0 adds to the depth logits a prior centred (in log depth, this
             standard deviation) where each cell's ray meets the ego frame's ground plane; 0 = none.
+        column_context: > 0 adds to the depth head a vertical convolution over this many cells of
+            the cell's image column (odd), so a facade's, a tree's or a car's cell sees the cells
+            below it, down to where the object stands on the ground, whose depth the ray gives;
+            0 = none (the head sees a 3x3 neighbourhood of cells).
     """
 
     enabled: bool = False
@@ -158,6 +162,7 @@ class LifterConfig:
     depth_bins: int = 48
     init_opacity: float = 0.5
     ground_prior_width: float = 0.0
+    column_context: int = 0
 
 
 @dataclass(frozen=True)
@@ -471,6 +476,8 @@ def _validated(cfg: GaussianADConfig) -> GaussianADConfig:
         problems.append("model.lifter needs 0 < depth_min < depth_max and depth_bins >= 2")
     if lf.ground_prior_width < 0:
         problems.append("model.lifter.ground_prior_width must be >= 0")
+    if lf.column_context < 0 or (lf.column_context > 0 and lf.column_context % 2 == 0):
+        problems.append(f"model.lifter.column_context must be 0 or an odd number of cells, not {lf.column_context}")
     if not 0 < lf.init_opacity < 1:
         problems.append("model.lifter.init_opacity must lie in (0, 1)")
     if (cfg.loss.depth_weight or cfg.loss.depth_semantic_weight) and not lf.enabled:

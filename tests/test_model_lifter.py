@@ -133,3 +133,30 @@ def test_the_ground_prior_puts_a_fresh_lifters_ground_cells_on_the_ground():
     assert torch.allclose(below[..., 2], torch.zeros_like(below[..., 2]), atol=0.25)   # on z = 0 within a bin
     above = out.depth[0, 0, :3]                                                # rows above the horizon: far (sky)
     assert bool((above > 50).all())
+
+
+@pytest.mark.parametrize("column_context", [0, 9])
+def test_the_column_context_lets_a_cell_see_where_its_column_meets_the_ground(column_context):
+    torch.manual_seed(0)
+    cfg = LifterConfig(enabled=True, depth_bins=8, column_context=column_context)
+    lifter = DepthLifter(16, cfg, DEFAULT_GRID, 0.25, 2.0).eval()
+    img_from_ego = _projection(hw=(192, 192))
+    feat = torch.randn(1, 16, 24, 24)
+    changed = feat.clone()
+    changed[0, :, 23, 3] += 1.0                                          # the bottom cell of column 3
+    with torch.no_grad():
+        a = lifter(feat, img_from_ego, (192, 192))[1].depth_logits[0, 0]   # (D, h, w)
+        b = lifter(changed, img_from_ego, (192, 192))[1].depth_logits[0, 0]
+    moved = (a - b).abs().amax(0)                                        # (h, w)
+    # GroupNorm's statistics carry a small change to every cell; what reaches a cell directly is
+    # many times that. Row 19 is 4 cells up: the same column against the median of the others.
+    others = torch.cat([moved[19, :3], moved[19, 4:]]).median()
+    if column_context:
+        assert moved[19, 3] > 5 * others
+    else:
+        assert moved[19, 3] < 2 * others                                 # a 3x3 head does not reach it
+
+
+def test_an_even_column_context_is_refused():
+    with pytest.raises(ValueError, match="column_context"):
+        build_config("tiny", {"model.lifter.column_context": "4"})

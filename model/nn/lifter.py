@@ -89,6 +89,11 @@ class DepthLifter(nn.Module):
         self.ray_embed = nn.Sequential(nn.Linear(4, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
         self.head = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.GroupNorm(min(8, dim), dim),
                                   nn.ReLU(inplace=True), nn.Conv2d(dim, self.num_out, 1))
+        # A vertical surface's depth is the ground depth where it stands, some cells further down the
+        # same image column: a 3x3 head does not reach there, a column convolution does.
+        k = cfg.column_context
+        self.column = (nn.Sequential(nn.Conv2d(dim, dim, (k, 1), padding=(k // 2, 0)), nn.GroupNorm(min(8, dim), dim),
+                                     nn.ReLU(inplace=True)) if k > 0 else None)
         self.feature_proj = nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim))
         edges = depth_bin_edges(cfg)
         self.register_buffer("bin_centres", 0.5 * (edges[1:] + edges[:-1]), persistent=False)
@@ -99,7 +104,10 @@ class DepthLifter(nn.Module):
         stride = (image_hw[0] / h, image_hw[1] / w)
         rays = _cell_rays(img_from_ego, (h, w), stride)
         cond = self.ray_embed(rays.conditioning().to(feat.dtype)).transpose(2, 3).reshape(b * c, d_feat, h, w)
-        out = self.head(feat + cond).float().reshape(b, c, self.num_out, h, w)
+        x = feat + cond
+        if self.column is not None:
+            x = x + self.column(x)
+        out = self.head(x).float().reshape(b, c, self.num_out, h, w)
         nb = self.cfg.depth_bins
         depth_logits = out[:, :, :nb]
         if self.cfg.ground_prior_width > 0:
