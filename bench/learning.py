@@ -15,7 +15,9 @@ and blank-images headline numbers and what the cameras gave, see ``model/eval/ab
 per-class occupancy IoU of the model and of the prior (``per_class_iou``), and, unless
 ``--no-fit-check``, a **fit check**: the same checkpoint evaluated on its own training scenes
 (``fit_check``: the non-ground classes' IoU, every class but ids 11-14, and detection mAP, beside the
-prior on the same samples), so that underfitting shows apart from generalisation.
+prior on the same samples), so that underfitting shows apart from generalisation. With a lifter and
+``camera_depth`` labels, ``lifter_depth`` gives the lifter's median depth error and class accuracy
+against the cells' nearest LiDAR points, per class (``model/eval/metrics/lifter_depth.py``).
 
     .venv/bin/python bench/learning.py --seed 1 --train-seed 0 --steps 150,300,600
     .venv/bin/python bench/learning.py --work /tmp/learn --reuse-data --steps 600 model.num_gaussians=4096
@@ -140,6 +142,17 @@ def _ablation_headline(doc: dict) -> dict | None:
     return out
 
 
+def _lifter(doc: dict) -> dict | None:
+    """The lifter against LiDAR: the median depth error, and per class of the cells' nearest points
+    its cells, class accuracy and median depth error (m)."""
+    r = doc.get("lifter_depth")
+    if not r:
+        return None
+    return {"median_error_m": _num(r["median_error_m"]),
+            "per_class": {k: {"cells": v["cells"], "class_accuracy": _num(v["class_accuracy"]),
+                              "median_error_m": _num(v["median_error_m"])} for k, v in r["per_class"].items()}}
+
+
 def _fit_check(doc: dict) -> dict:
     """The evaluation on the training scenes: non-ground per-class IoU and detection mAP, model and prior."""
     occ = (doc.get("occupancy") or {}).get("all")
@@ -244,6 +257,7 @@ def main() -> None:
                    "baselines": base, "beats_baseline": _beats(model, base),
                    "per_class_iou": {"model": _per_class((doc.get("occupancy") or {}).get("all")),
                                      "prior": _per_class(_prior_occupancy(doc))},
+                   "detection_map": _num((doc.get("detection") or {}).get("mAP")), "lifter_depth": _lifter(doc),
                    "ablations": _ablation_headline(doc), "fit_check": fit,
                    "train_loss": _num(seen[-1]["loss"]) if seen else None,
                    "train_wall_s_total": timing["wall_s"], "train_cpu_s_total": timing["cpu_s"],

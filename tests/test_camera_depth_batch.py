@@ -162,3 +162,34 @@ def test_validate_refuses_a_batch_without_depth_slots():
         empty.validate()
     with pytest.raises(DataError, match="depth_camera must be torch.int64"):
         dataclasses.replace(batch, depth_camera=batch.depth_camera.int()).validate()
+
+
+@pytest.mark.slow
+def test_the_eval_scores_the_lifter_cell_by_cell_against_the_nearest_points(built):
+    """The lifter's report: its depth and class at each cell that holds a point, per the point's class,
+    with the cells in camera order (cameras 0-2 told the right class, 3-5 a wrong one)."""
+    from datatools.grid import DEFAULT_GRID
+    from model.eval.scores import PassScores
+    from model.losses.depth_loss import nearest_cell_points
+    from model.nn.lifter import LiftOutput
+
+    _, sample = built
+    car = np.full_like(sample.depth.semantics, 4)                         # occupancy id 4: car
+    sample = dataclasses.replace(sample, depth=dataclasses.replace(sample.depth, semantics=car))
+    packed = pack_samples([sample], IMAGE_HW, None).to("cpu")
+    cams, h, w, stride = len(CAMERA_CHANNELS), IMAGE_HW[0] // 8, IMAGE_HW[1] // 8, (8.0, 8.0)
+    semantic = torch.zeros(1, cams, 16, h, w)
+    semantic[0, :3, 3] = 1.0                                              # channel 3 = id 4
+    semantic[0, 3:, 0] = 1.0
+    lift = LiftOutput(torch.zeros(1, cams, 4, h, w), semantic, torch.full((1, cams, h, w), 10.0), stride)
+    scores = PassScores(DEFAULT_GRID)
+    scores.add_lifter(packed, lift)
+    got = scores.lifter.result()
+    near = nearest_cell_points(packed.depth_points[0], packed.depth_camera[0], packed.depth_semantics[0], (h, w),
+                               stride, cams)
+    assert got.cells == near.cell.numel() > 1000
+    assert set(got.per_class) == {"car"}
+    first_three = (near.cell // (h * w) < 3).float().mean().item()
+    assert got.per_class["car"].class_accuracy == pytest.approx(first_three)
+    assert 0 < first_three < 1
+    assert got.median_error_m == pytest.approx(float(np.median(np.abs(10.0 - near.depth.numpy()))), rel=1e-6)

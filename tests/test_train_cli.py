@@ -159,7 +159,7 @@ def test_eval_writes_every_metric_and_prints_the_table(trained, shard_dir, tmp_p
     scenes = sorted({sh_scene for sp in manifest["splits"].values() for sh in sp["shards"] for sh_scene in sh["scenes"]})
     assert abl["donors"]["scenes"] == {s: scenes[(i + 1) % len(scenes)] for i, s in enumerate(scenes)}
     for name in ("swapped_images", "blank_images"):
-        assert set(abl[name]) == {"counts", "planning", "occupancy", "forecasting", "detection", "map"}
+        assert set(abl[name]) == {"counts", "planning", "occupancy", "forecasting", "detection", "map", "lifter_depth"}
         assert abl[name]["counts"] == doc["counts"]
         assert abl[name]["occupancy"]["all"]["num_voxels"] == doc["occupancy"]["all"]["num_voxels"]
         assert abl[name]["detection"]["gt_source"] == doc["detection"]["gt_source"]

@@ -60,6 +60,7 @@ from model.eval.ablation import (
 from model.eval.metrics.baselines import TrainingPriors, constant_velocity_plan, fit_training_priors
 from model.eval.metrics.detection import DetectionResult
 from model.eval.metrics.forecasting import ForecastAccumulator, ForecastResult
+from model.eval.metrics.lifter_depth import LifterDepthResult
 from model.eval.metrics.occupancy import OccupancyAccumulator, OccupancyResult
 from model.eval.metrics.planning import BevGrid, PlanningAccumulator, PlanningResult, future_obstacles
 from model.eval.scores import PassMetrics, PassScores, upsample_labels
@@ -160,6 +161,8 @@ class EvalReport:
         counts: samples that had each metric's labels.
         baselines: the input-free baselines on the same samples (None without training labels).
         ablations: the camera ablation on the same samples (None when not asked for).
+        lifter_depth: the lifter's depth and class against LiDAR (None without a lifter or
+            ``camera_depth`` labels).
     """
 
     checkpoint: str
@@ -174,12 +177,13 @@ class EvalReport:
     counts: dict[str, int]
     baselines: Optional[BaselineReport] = None
     ablations: Optional[AblationReport] = None
+    lifter_depth: Optional[LifterDepthResult] = None
 
     @property
     def metrics(self) -> PassMetrics:
         """The model's metrics, as each ablation's are held."""
         return PassMetrics(self.planning, self.occupancy_all, self.occupancy_camera, self.forecasting,
-                           self.detection, self.map, self.counts)
+                           self.detection, self.map, self.counts, self.lifter_depth)
 
     def to_dict(self) -> dict:
         def d(x):
@@ -270,7 +274,7 @@ def evaluate(cfg: EvalConfig) -> EvalReport:
     return EvalReport(checkpoint=str(cfg.checkpoint), step=ck.step, num_samples=n, planning=metrics.planning,
                       occupancy_all=metrics.occupancy_all, occupancy_camera=metrics.occupancy_camera,
                       forecasting=metrics.forecasting, detection=metrics.detection, map=metrics.map,
-                      counts=metrics.counts,
+                      counts=metrics.counts, lifter_depth=metrics.lifter_depth,
                       baselines=base.result(cfg.baseline_data.description) if base is not None else None,
                       ablations=ablation.result(metrics, cfg.dataroot, version) if ablation is not None else None)
 
@@ -589,6 +593,17 @@ def format_table(report: EvalReport) -> str:
         lines.append(f"{'map AP (Chamfer)':<28}" + "  ".join(f"{c} {_f(v, 100.0)}" for c, v in m.class_ap.items())
                      + f"   mAP {_f(m.map, 100.0)} %")
         lines += [f"  {name:<26}mAP {_f(a.map.map, 100.0)} %" for name, a in ablated if a.map is not None]
+    if report.lifter_depth is not None:
+        lines += _lifter_rows(report.lifter_depth)
     if report.ablations is not None:
         lines += _camera_gain_rows(report.ablations)
     return "\n".join(lines)
+
+
+def _lifter_rows(r: LifterDepthResult) -> list[str]:
+    """The lifter against LiDAR: overall, then per class of the cells' nearest points."""
+    lines = [f"{'lifter vs LiDAR':<28}{r.cells} cells, median depth error {_f(r.median_error_m)} m"]
+    lines += [f"  {name:<26}{c.cells:>7} cells  class {_f(c.class_accuracy, 100.0, 1)} %  "
+              f"depth error {_f(c.median_error_m)} m ({_f(c.median_relative_error, 100.0, 1)} %)"
+              for name, c in r.per_class.items()]
+    return lines

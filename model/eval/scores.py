@@ -24,10 +24,13 @@ from model.eval.metrics.detection import (
     evaluate_detection_with_dataroot,
 )
 from model.eval.metrics.forecasting import ForecastAccumulator, ForecastResult
+from model.eval.metrics.lifter_depth import LifterDepthAccumulator, LifterDepthResult
 from model.eval.metrics.map_ap import MapAPAccumulator, MapAPResult
 from model.eval.metrics.occupancy import OccupancyAccumulator, OccupancyResult
 from model.eval.metrics.planning import BevGrid, PlanningAccumulator, PlanningResult
+from model.losses.depth_loss import nearest_cell_points
 from model.losses.label_pool import pool_factor
+from model.nn.lifter import LiftOutput
 from model.nn.output import ModelOutput
 from shards.sample import ShardSample
 
@@ -51,6 +54,8 @@ class PassMetrics:
     Attributes:
         planning, occupancy_all, occupancy_camera, forecasting, detection, map: the results.
         counts: samples that had each metric's labels.
+        lifter_depth: the lifter's depth and class against LiDAR (a model with a lifter, on samples
+            with ``camera_depth``; :mod:`model.eval.metrics.lifter_depth`).
     """
 
     planning: Optional[PlanningResult]
@@ -60,6 +65,7 @@ class PassMetrics:
     detection: Optional[DetectionResult]
     map: Optional[MapAPResult]
     counts: dict[str, int]
+    lifter_depth: Optional[LifterDepthResult] = None
 
     def to_dict(self) -> dict:
         def d(x):
@@ -67,7 +73,8 @@ class PassMetrics:
 
         return {"counts": self.counts, "planning": d(self.planning),
                 "occupancy": {"all": d(self.occupancy_all), "camera_mask": d(self.occupancy_camera)},
-                "forecasting": d(self.forecasting), "detection": d(self.detection), "map": d(self.map)}
+                "forecasting": d(self.forecasting), "detection": d(self.detection), "map": d(self.map),
+                "lifter_depth": d(self.lifter_depth)}
 
 
 class PassScores:
@@ -82,8 +89,9 @@ class PassScores:
         self.det_pred: dict[str, DetectionPrediction] = {}
         self.det_gt: dict[str, DetectionPrediction] = {}
         self.det_pts: dict[str, np.ndarray] = {}
+        self.lifter = LifterDepthAccumulator()
         self.counts = dict.fromkeys(("planning", "collision", "occupancy", "camera_mask", "future_occupancy",
-                                     "detection", "map"), 0)
+                                     "detection", "map", "camera_depth"), 0)
 
     def add(self, sample: ShardSample, packed: PackedBatch, out: ModelOutput, obstacles: Optional[np.ndarray]) -> None:
         """One sample (batch of one): its packed labels and the model's output on it."""
@@ -118,6 +126,19 @@ class PassScores:
             m = out.map_elements
             self.map.add(m.polylines[0].cpu().numpy(), m.labels[0].cpu().numpy(), m.scores[0].cpu().numpy(),
                          sample.map.polylines, sample.map.labels)
+        if sup.camera_depth and out.lift is not None:
+            counts["camera_depth"] += 1
+            self.add_lifter(packed, out.lift)
+
+    def add_lifter(self, packed: PackedBatch, lift: LiftOutput) -> None:
+        """The lifter's expected depth and class at each of the sample's cells that hold a LiDAR point."""
+        cams, _, h, w = lift.semantic_logits.shape[1:]
+        near = nearest_cell_points(packed.depth_points[0], packed.depth_camera[0], packed.depth_semantics[0],
+                                   (h, w), lift.stride, cams)
+        cell = near.cell.to(lift.depth.device)
+        depth = lift.depth[0].reshape(-1)[cell]
+        channel = lift.semantic_logits[0].permute(0, 2, 3, 1).reshape(cams * h * w, -1)[cell].argmax(-1)
+        self.lifter.add(depth.cpu().numpy(), near.depth.numpy(), channel.cpu().numpy(), near.semantics.numpy())
 
     def _detection(self, dataroot: Optional[Path], version: Optional[str]) -> Optional[DetectionResult]:
         """The devkit's detection metrics: against the dataroot's annotations when there is one, else
@@ -139,4 +160,4 @@ class PassScores:
             occupancy_camera=self.occ_cam.result() if counts["camera_mask"] else None,
             forecasting=self.forecast.result() if counts["future_occupancy"] else None,
             detection=self._detection(dataroot, version), map=self.map.result() if counts["map"] else None,
-            counts=dict(counts))
+            counts=dict(counts), lifter_depth=self.lifter.result() if counts["camera_depth"] else None)

@@ -25,7 +25,7 @@ from torch.nn import functional as F
 
 from datatools.classes import SEMANTIC_CLASSES
 
-__all__ = ["CellTargets", "cell_targets", "depth_losses"]
+__all__ = ["CellTargets", "CellPoints", "nearest_cell_points", "cell_targets", "depth_losses"]
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,23 @@ class CellTargets:
     semantics: Tensor
 
 
-def cell_targets(points: Tensor, camera: Tensor, semantics: Tensor, cells_hw: tuple[int, int],
-                 stride: tuple[float, float], num_cameras: int, edges: Tensor) -> CellTargets:
+@dataclass(frozen=True)
+class CellPoints:
+    """The nearest LiDAR point of every feature cell that holds one (one sample).
+
+    Attributes:
+        cell: ``(K,)`` int64 flat index ``(camera * h + row) * w + column``, increasing.
+        depth: ``(K,)`` float32 the nearest point's depth along the optical axis, metres.
+        semantics: ``(K,)`` int64 class channel (occupancy id - 1) of that point, -1 for none.
+    """
+
+    cell: Tensor
+    depth: Tensor
+    semantics: Tensor
+
+
+def nearest_cell_points(points: Tensor, camera: Tensor, semantics: Tensor, cells_hw: tuple[int, int],
+                        stride: tuple[float, float], num_cameras: int) -> CellPoints:
     """The nearest point of every feature cell that holds one.
 
     Args:
@@ -53,9 +68,6 @@ def cell_targets(points: Tensor, camera: Tensor, semantics: Tensor, cells_hw: tu
         semantics: ``(P,)`` int64 occupancy ids (0 ignore, 1..16, 255 unknown).
         cells_hw: ``(h, w)`` feature cells per camera; stride: ``(sy, sx)`` pixels per cell.
         num_cameras: cameras per sample.
-        edges: ``(D + 1,)`` increasing depth-bin edges, metres.
-    Returns:
-        :class:`CellTargets`, cells in increasing order.
     """
     h, w = cells_hw
     row = torch.floor((points[:, 1] + 0.5) / stride[0]).to(torch.int64)
@@ -74,10 +86,24 @@ def cell_targets(points: Tensor, camera: Tensor, semantics: Tensor, cells_hw: tu
         0, inverse, cls.to(torch.int64), reduce="amax")
     num_classes = len(SEMANTIC_CLASSES)
     channel = torch.where((cell_cls >= 1) & (cell_cls <= num_classes), cell_cls - 1, torch.full_like(cell_cls, -1))
-    edges = edges.to(depth.device)
-    b = torch.bucketize(nearest, edges, right=True) - 1
-    b = torch.where((nearest >= edges[0]) & (nearest < edges[-1]), b, torch.full_like(b, -1))
-    return CellTargets(cells, b, channel)
+    return CellPoints(cells, nearest, channel)
+
+
+def cell_targets(points: Tensor, camera: Tensor, semantics: Tensor, cells_hw: tuple[int, int],
+                 stride: tuple[float, float], num_cameras: int, edges: Tensor) -> CellTargets:
+    """The depth bin and class of every cell's nearest point (:func:`nearest_cell_points`).
+
+    Args:
+        points, camera, semantics, cells_hw, stride, num_cameras: as :func:`nearest_cell_points`.
+        edges: ``(D + 1,)`` increasing depth-bin edges, metres.
+    Returns:
+        :class:`CellTargets`, cells in increasing order.
+    """
+    near = nearest_cell_points(points, camera, semantics, cells_hw, stride, num_cameras)
+    edges = edges.to(near.depth.device)
+    b = torch.bucketize(near.depth, edges, right=True) - 1
+    b = torch.where((near.depth >= edges[0]) & (near.depth < edges[-1]), b, torch.full_like(b, -1))
+    return CellTargets(near.cell, b, near.semantics)
 
 
 def depth_losses(depth_logits: Tensor, semantic_logits: Tensor, targets: CellTargets) -> tuple[Tensor | None, Tensor | None]:
