@@ -276,6 +276,9 @@ class LossConfig:
             each feature cell (the ``camera_depth`` label group; :mod:`model.losses.depth_loss`).
         depth_semantic_weight: cross-entropy of the lifter's per-cell classes against that point's
             lidarseg class.
+        depth_class_balanced: both camera-depth terms averaged within each class of the cells'
+            nearest points first, then over the classes (the road's many cells and a car's few weigh
+            the same); else one mean over the cells.
         occ_class_weights: cross-entropy weights of the 17 predicted classes in the order
             ``1..16, empty`` (current and future occupancy); empty tuple: derived from the training
             shards' label counts when ``occ_class_weights_from_labels`` is set, else all 1.
@@ -311,6 +314,7 @@ class LossConfig:
     occ_aux_weight: float = 0.0
     depth_weight: float = 0.0
     depth_semantic_weight: float = 0.0
+    depth_class_balanced: bool = False
     occ_class_weights: tuple[float, ...] = ()
     occ_class_weights_from_labels: bool = True
     use_camera_mask: bool = True

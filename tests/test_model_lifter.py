@@ -12,7 +12,7 @@ from datatools.grid import DEFAULT_GRID
 from datatools.synth.cameras import CameraSpec
 from model.config import LifterConfig, build_config
 from model.data.synthetic import make_synthetic_batch
-from model.losses.depth_loss import cell_targets, depth_losses
+from model.losses.depth_loss import CellTargets, cell_targets, depth_losses
 from model.nn.encoder import project_points
 from model.nn.gaussianad import build_model, compute_losses
 from model.nn.lifter import DepthLifter, _cell_rays, cell_centres, depth_bin_edges
@@ -160,3 +160,20 @@ def test_the_column_context_lets_a_cell_see_where_its_column_meets_the_ground(co
 def test_an_even_column_context_is_refused():
     with pytest.raises(ValueError, match="column_context"):
         build_config("tiny", {"model.lifter.column_context": "4"})
+
+
+def test_class_balanced_depth_losses_weigh_every_class_the_same():
+    torch.manual_seed(0)
+    depth_logits, semantic_logits = torch.randn(1, 8, 2, 5), torch.randn(1, 16, 2, 5)
+    # nine road cells (channel 10) and one car cell (channel 3), each with a depth bin
+    targets = CellTargets(torch.arange(10), torch.arange(10) % 8, torch.tensor([10] * 9 + [3]))
+    plain_d, plain_s = depth_losses(depth_logits, semantic_logits, targets)
+    bal_d, bal_s = depth_losses(depth_logits, semantic_logits, targets, class_balanced=True)
+    dl = depth_logits.permute(0, 2, 3, 1).reshape(10, 8)
+    ce = torch.nn.functional.cross_entropy(dl, targets.depth_bin, reduction="none")
+    assert plain_d.item() == pytest.approx(ce.mean().item(), rel=1e-5)
+    assert bal_d.item() == pytest.approx(0.5 * (ce[:9].mean() + ce[9]).item(), rel=1e-5)
+    sl = semantic_logits.permute(0, 2, 3, 1).reshape(10, 16)
+    cs = torch.nn.functional.cross_entropy(sl, targets.semantics, reduction="none")
+    assert plain_s.item() == pytest.approx(cs.mean().item(), rel=1e-5)
+    assert bal_s.item() == pytest.approx(0.5 * (cs[:9].mean() + cs[9]).item(), rel=1e-5)

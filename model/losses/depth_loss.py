@@ -106,12 +106,16 @@ def cell_targets(points: Tensor, camera: Tensor, semantics: Tensor, cells_hw: tu
     return CellTargets(near.cell, b, near.semantics)
 
 
-def depth_losses(depth_logits: Tensor, semantic_logits: Tensor, targets: CellTargets) -> tuple[Tensor | None, Tensor | None]:
+def depth_losses(depth_logits: Tensor, semantic_logits: Tensor, targets: CellTargets,
+                 class_balanced: bool = False) -> tuple[Tensor | None, Tensor | None]:
     """Depth-bin and class cross-entropy of one sample.
 
     Args:
         depth_logits: ``(C, D, h, w)``; semantic_logits: ``(C, 16, h, w)``.
         targets: the sample's :func:`cell_targets`.
+        class_balanced: average each term within every class of the cells' nearest points first (cells
+            without a class form one group), then over those groups, so the road's thousand cells and a
+            car's forty weigh the same; else one mean over the cells.
     Returns:
         ``(depth, semantics)`` scalar means over the target cells, None where the sample has none.
     """
@@ -119,6 +123,19 @@ def depth_losses(depth_logits: Tensor, semantic_logits: Tensor, targets: CellTar
     dl = depth_logits.permute(0, 2, 3, 1).reshape(c * h * w, d)[targets.cell]
     sl = semantic_logits.permute(0, 2, 3, 1).reshape(c * h * w, -1)[targets.cell]
     has_d, has_s = targets.depth_bin >= 0, targets.semantics >= 0
-    depth = F.cross_entropy(dl[has_d].float(), targets.depth_bin[has_d]) if bool(has_d.any()) else None
-    sem = F.cross_entropy(sl[has_s].float(), targets.semantics[has_s]) if bool(has_s.any()) else None
+    depth = sem = None
+    if bool(has_d.any()):
+        ce = F.cross_entropy(dl[has_d].float(), targets.depth_bin[has_d], reduction="none")
+        depth = _group_mean(ce, targets.semantics[has_d]) if class_balanced else ce.mean()
+    if bool(has_s.any()):
+        ce = F.cross_entropy(sl[has_s].float(), targets.semantics[has_s], reduction="none")
+        sem = _group_mean(ce, targets.semantics[has_s]) if class_balanced else ce.mean()
     return depth, sem
+
+
+def _group_mean(values: Tensor, groups: Tensor) -> Tensor:
+    """The mean over groups of each group's mean: ``(K,)`` values, ``(K,)`` int group ids (any, -1 too)."""
+    ids, inverse = torch.unique(groups, return_inverse=True)
+    sums = values.new_zeros(ids.numel()).index_add(0, inverse, values)
+    counts = values.new_zeros(ids.numel()).index_add(0, inverse, torch.ones_like(values))
+    return (sums / counts).mean()

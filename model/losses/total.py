@@ -168,7 +168,8 @@ def _camera_depth(x: _Inputs, active: frozenset[str]) -> _Values:
     for i in torch.nonzero(batch.supervision.camera_depth, as_tuple=False)[:, 0].tolist():
         targets = cell_targets(batch.depth_points[i], batch.depth_camera[i], batch.depth_semantics[i], (h, w),
                                lift.stride, cams, edges)
-        depth, sem = depth_losses(lift.depth_logits[i], lift.semantic_logits[i], targets)
+        depth, sem = depth_losses(lift.depth_logits[i], lift.semantic_logits[i], targets,
+                                  x.cfg.loss.depth_class_balanced)
         if depth is not None:
             values["depth"].append(depth)
         if sem is not None:
