@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
+from typing import TYPE_CHECKING, List, Optional
 
 import typer
 
@@ -29,6 +29,9 @@ from cli.locations import require_path
 from cli.overrides import key_values
 from model.config import preset_names
 from model.train.run_config import CONFIG_SUFFIXES, RunConfig, resolve_run_config
+
+if TYPE_CHECKING:
+    from model.data.loader import DataSource
 
 app = new_app(__doc__.split("\n")[0])
 
@@ -66,7 +69,8 @@ def train_command(
     out: Optional[Path] = typer.Option(None, help="run folder: metrics.jsonl, checkpoints/, tensorboard/, "
                                        "config.json (default with --resume: that run's folder)"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this folder from its latest "
-                                          "checkpoint, configured as it recorded (RUN/config.json)"),
+                                          "checkpoint, configured as it recorded (RUN/config.json), on the shards it "
+                                          "recorded unless --shards or --manifest names others"),
     resume_from: Optional[Path] = typer.Option(None, help="continue from this checkpoint, configured by --config "
                                                "and the overrides"),
     print_config: bool = typer.Option(False, "--print-config", help="print the resolved configuration as JSON "
@@ -92,8 +96,9 @@ def train_command(
     if out is None:
         raise typer.BadParameter("name the run folder (--out RUN), or continue one with --resume RUN",
                                  param_hint="--out")
-    if (shards is None) == (manifest is None):
-        raise typer.BadParameter("give exactly one of --shards and --manifest")
+    if shards is not None and manifest is not None or (shards is None and manifest is None and resume is None):
+        raise typer.BadParameter("give exactly one of --shards and --manifest (with --resume RUN: the shards RUN "
+                                 "recorded, when neither is given)")
     require_path(manifest, "--manifest")
     require_path(resume_from, "--resume-from")
     _train(run_config, model_over, shards, manifest, split, allow_eval_split, out, resume, resume_from, progress)
@@ -125,7 +130,8 @@ def _train(run_config: RunConfig, model_over: dict[str, str], shards: Optional[s
         with handle_errors():
             if manifest is not None:
                 split = _training_split(manifest, split, allow_eval_split)
-            data = resolve_data_source(shards, manifest, split)
+            data = (resolve_data_source(shards, manifest, split) if shards is not None or manifest is not None
+                    else _recorded_data(resume))
             ckpt = resume_from if resume_from is not None else resolve_resume(out, "auto" if resume else None)
             try:
                 # the shards' label grid, unless the configuration sets one
@@ -144,6 +150,19 @@ def _train(run_config: RunConfig, model_over: dict[str, str], shards: Optional[s
         typer.echo(f"trained steps {summary.first_step}..{summary.steps} in {summary.seconds:.1f} s "
                    f"({summary.samples_per_s:.2f} samples/s, {summary.nonfinite_skips} non-finite steps skipped); "
                    f"last loss {summary.last_loss:.4f}; checkpoint {summary.checkpoint}")
+
+
+def _recorded_data(run: Path) -> DataSource:
+    """The shards ``run`` trained on, as its ``config.json`` records them (``--resume RUN`` alone)."""
+    from datatools.errors import DataError
+    from model.data.loader import DataSource
+
+    record = run / "config.json"
+    try:
+        return DataSource.from_dict(json.loads(record.read_text())["data"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"the run's record names no shards to resume on ({exc}); give --shards or --manifest",
+                        record, kind="missing_manifest") from None
 
 
 def _training_split(manifest: str, split: Optional[str], allow_eval_split: bool) -> str:

@@ -4,6 +4,7 @@ run's own ``RUN/config.json``, and the refusal of a resume that changes the sche
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -74,6 +75,20 @@ def test_resume_reads_the_run_record_and_refuses_a_changed_schedule(first_run, s
     res = runner.invoke(train_app, ["--manifest", str(shard_dir), "--split", "all", "--resume", str(first_run), "--no-progress",
                                     "train.log_every=5"])
     assert res.exit_code == 0, res.output
+
+
+def test_resume_alone_trains_on_the_shards_the_run_recorded(first_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(first_run, run)
+    res = runner.invoke(train_app, ["--resume", str(run), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "trained steps 2..2" in res.output
+    # a record without its data section: the error names the record and says what to give
+    doc = json.loads((run / "config.json").read_text())
+    del doc["data"]
+    (run / "config.json").write_text(json.dumps(doc))
+    res = runner.invoke(train_app, ["--resume", str(run), "--no-progress"])
+    assert res.exit_code == 1 and "give --shards or --manifest" in res.stderr and "config.json" in res.stderr
 
 
 def test_print_config_prints_the_resolved_config_and_does_not_train(tmp_path):

@@ -142,6 +142,21 @@ class DataSource:
                 "description": redact(self.description), "source_dataroot": self.source_dataroot,
                 "source_version": self.source_version, "manifest": redact(self.manifest)}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> DataSource:
+        """The data source a run recorded (:meth:`to_dict`, ``RUN/config.json``'s ``data``).
+
+        Raises:
+            ValueError: a record without ``urls`` or ``schema_version``.
+        """
+        try:
+            urls, version = tuple(str(u) for u in d["urls"]), int(d["schema_version"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"the recorded data source has no valid {exc}") from None
+        grid = GridSpec.from_dict(d["grid"]) if d.get("grid") else None
+        return cls(urls, version, grid, str(d.get("description", "")), str(d.get("source_dataroot", "")),
+                   str(d.get("source_version", "")), str(d.get("manifest", "")))
+
 
 def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = None,
                         split: Optional[str] = None) -> DataSource:
