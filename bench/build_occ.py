@@ -20,8 +20,18 @@ of a worker process; with one worker the run's own process), per-stage seconds, 
 ``cpu_seconds_per_keyframe`` is the CPU time of the run (all its processes) per built keyframe (for
 the faithful mode it includes the whole scenes' aggregation), and ``load_average_before`` the
 machine's 1-minute load when the measurement started: on a shared machine, read both.
-``--extras`` also builds the other label groups (masks, flow, future, ...), off by default: this
-measures the occupancy labels.
+The other label groups (masks, flow, future, trajectories, agents, map, camera depth) are built
+too unless ``--no-extras``. After each measurement's row come its **group rows** (``"row": "group"``),
+one per label group, with its seconds per keyframe, wall and CPU: ``occupancy`` (with its stages
+``aggregate``, ``surface``, ``label``; the scene's aggregation spread over all its keyframes),
+each extra group (``mask_lidar``, ``mask_camera``, ``flow``, ``future``, ``trajectory``,
+``agents``, ``map``, ``camera_depth``) and ``write``, so that a slowdown shows where it happens.
+
+The synthetic scenes have no cameras (the occupancy does not read them), so the camera groups are
+measured on the real fixtures (``shared/realdata``, when present), each built the same way in its own
+process with one worker, default mode: ``real_keyframe`` (one keyframe, six 1600x900 cameras, one
+scan) and ``real_sequence`` (11 keyframes with their sweeps and lidarseg, no cameras); ``--no-real``
+leaves them out.
 
 Run: ``.venv/bin/python bench/build_occ.py [--workers 1,2] [--faithful-keyframes 1] [--data DIR]``.
 """
@@ -41,6 +51,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+REALDATA = REPO.parent / "shared" / "realdata"
+REAL_FIXTURES = {"real_keyframe": "nuscenes-keyframe", "real_sequence": "nuscenes-sequence"}
 
 
 def _ensure_data(data: Path, scenes: int) -> Path:
@@ -74,7 +87,7 @@ def _child(args: argparse.Namespace) -> None:
     t, c = time.perf_counter(), cpu()
     load = os.getloadavg()[0]
     options = BuildOptions(workers=args.workers, keyframe_limit=args.keyframe_limit, extras=args.extras)
-    summary = build_occ(OccConfig(mode=args.mode), args.data, "v1.0-synth", args.out, options, progress=False)
+    summary = build_occ(OccConfig(mode=args.mode), args.data, args.version, args.out, options, progress=False)
     wall, cpu_s = time.perf_counter() - t, cpu() - c
 
     scenes = []
@@ -86,34 +99,71 @@ def _child(args: argparse.Namespace) -> None:
 
 
 def _measure(mode: str, workers: int, data: Path, work: Path, keyframe_limit: int | None, extras: bool,
-             keyframes_per_scene: int) -> dict:
-    out = work / f"{mode}-w{workers}"
+             keyframes_per_scene: int | None, source: str = "synthetic", version: str = "v1.0-synth") -> list[dict]:
+    """One build in a fresh process: its summary row, then one row per label group.
+
+    ``keyframes_per_scene``: keyframes of each scene (to spread the aggregation over all of them when
+    ``keyframe_limit`` builds fewer); None: every keyframe is built."""
+    out = work / f"{source}-{mode}-w{workers}"
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, __file__, "--child", "--mode", mode, "--workers", str(workers), "--data", str(data),
-           "--out", str(out)] + (["--keyframe-limit", str(keyframe_limit)] if keyframe_limit else []) + \
-        (["--extras"] if extras else [])
+           "--out", str(out), "--version", version] + (["--keyframe-limit", str(keyframe_limit)] if keyframe_limit else []) + \
+        ([] if extras else ["--no-extras"])
     run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     if run.returncode != 0:
-        raise RuntimeError(f"{mode} x{workers} failed:\n{run.stderr[-3000:]}")
+        raise RuntimeError(f"{source} {mode} x{workers} failed:\n{run.stderr[-3000:]}")
     raw = json.loads(run.stdout.strip().splitlines()[-1])
     built = sum(s["keyframes_built"] for s in raw["scenes"])
     worker_seconds = 0.0
     stages: dict[str, float] = {}
+    wall: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     for s in raw["scenes"]:
         t = s["timing"]
-        share = s["keyframes_built"] / keyframes_per_scene  # aggregation belongs to all keyframes of the scene
+        # aggregation belongs to all keyframes of the scene
+        share = s["keyframes_built"] / keyframes_per_scene if keyframes_per_scene else 1.0
         worker_seconds += t["aggregate"] * share + (t["total"] - t["aggregate"])
         for k, v in t.items():
-            stages[k] = stages.get(k, 0.0) + v
+            if isinstance(v, (int, float)):
+                stages[k] = stages.get(k, 0.0) + v
+        for k in ("aggregate", "surface", "label", "write"):
+            f = share if k == "aggregate" else 1.0
+            wall[k] = wall.get(k, 0.0) + t[k] * f
+            cpu[k] = cpu.get(k, 0.0) + t.get("cpu", {}).get(k, 0.0) * f
+        for k, (w, c) in t.get("groups", {}).items():
+            wall[k] = wall.get(k, 0.0) + w
+            cpu[k] = cpu.get(k, 0.0) + c
     rss = max([s["peak_rss_mib"] for s in raw["scenes"]] + ([raw["self_rss_mib"]] if workers == 1 else []))
-    return {"mode": mode, "workers": workers, "seconds_per_keyframe": round(worker_seconds / built, 3),
-            "wall_seconds": round(raw["wall"], 2), "keyframes": built,
-            "keyframes_per_second": round(built / raw["wall"], 3), "peak_rss_mib": round(rss, 1),
-            "cpu_seconds_per_keyframe": round(raw["cpu"] / built, 3), "load_average_before": round(raw["load_before"], 2),
-            "scenes": len(raw["scenes"]), "keyframes_per_scene": keyframes_per_scene,
-            "keyframe_limit": keyframe_limit, "extras": extras,
-            "stage_seconds": {k: round(v, 2) for k, v in stages.items()},
-            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+    head = {"source": source, "mode": mode, "workers": workers}
+    summary = {**head, "seconds_per_keyframe": round(worker_seconds / built, 3),
+               "wall_seconds": round(raw["wall"], 2), "keyframes": built,
+               "keyframes_per_second": round(built / raw["wall"], 3), "peak_rss_mib": round(rss, 1),
+               "cpu_seconds_per_keyframe": round(raw["cpu"] / built, 3), "load_average_before": round(raw["load_before"], 2),
+               "scenes": len(raw["scenes"]), "keyframes_per_scene": keyframes_per_scene,
+               "keyframe_limit": keyframe_limit, "extras": extras,
+               "stage_seconds": {k: round(v, 2) for k, v in stages.items()},
+               "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+    return [summary] + _group_rows(head, wall, cpu, built)
+
+
+_OCCUPANCY_STAGES = ("aggregate", "surface", "label")
+
+
+def _group_rows(head: dict, wall: dict, cpu: dict, built: int) -> list[dict]:
+    """One row per label group (seconds per built keyframe, wall and CPU): occupancy with its stages,
+    then each extra group that was timed, then the writing of the files."""
+    def per(d: dict, k: str) -> float:
+        return round(d.get(k, 0.0) / built, 4)
+
+    rows = [{**head, "row": "group", "group": "occupancy",
+             "wall_s_per_keyframe": round(sum(per(wall, k) for k in _OCCUPANCY_STAGES), 4),
+             "cpu_s_per_keyframe": round(sum(per(cpu, k) for k in _OCCUPANCY_STAGES), 4),
+             "stages": {k: {"wall_s_per_keyframe": per(wall, k), "cpu_s_per_keyframe": per(cpu, k)}
+                        for k in _OCCUPANCY_STAGES}}]
+    for k in [k for k in wall if k not in _OCCUPANCY_STAGES and k != "write"] + ["write"]:
+        rows.append({**head, "row": "group", "group": k, "wall_s_per_keyframe": per(wall, k),
+                     "cpu_s_per_keyframe": per(cpu, k)})
+    return rows
 
 
 def main() -> None:
@@ -124,12 +174,14 @@ def main() -> None:
     p.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     p.add_argument("--faithful-keyframes", type=int, default=1, help="faithful mode: keyframes per scene (0: skip)")
     p.add_argument("--modes", default="default,faithful")
-    p.add_argument("--extras", action="store_true", help="also build the other label groups")
+    p.add_argument("--no-extras", dest="extras", action="store_false", help="occupancy only")
+    p.add_argument("--no-real", dest="real", action="store_false", help="skip the real fixtures")
     # internal: one measurement in a child process
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--mode", default="default", help=argparse.SUPPRESS)
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--keyframe-limit", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--version", default="v1.0-synth", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         args.workers = int(args.workers)
@@ -139,6 +191,7 @@ def main() -> None:
     from datatools.synth import NUSCENES_SIZED
 
     args.work.mkdir(parents=True, exist_ok=True)
+
     for mode in args.modes.split(","):
         limit = None
         if mode == "faithful":
@@ -146,7 +199,17 @@ def main() -> None:
                 continue
             limit = args.faithful_keyframes
         for w in (int(v) for v in args.workers.split(",")):
-            print(json.dumps(_measure(mode, w, data, args.work, limit, args.extras, NUSCENES_SIZED.samples)), flush=True)
+            _emit(_measure(mode, w, data, args.work, limit, args.extras, NUSCENES_SIZED.samples))
+    if args.real and "default" in args.modes.split(","):
+        for source, folder in REAL_FIXTURES.items():
+            if (REALDATA / folder).is_dir():
+                _emit(_measure("default", 1, REALDATA / folder, args.work, None, args.extras, None,
+                                       source, "v1.0-mini"))
+
+
+def _emit(rows: list[dict]) -> None:
+    for r in rows:
+        print(json.dumps(r), flush=True)
 
 
 if __name__ == "__main__":

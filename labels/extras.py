@@ -109,7 +109,7 @@ class ExtrasConfig:
 
 @dataclass(frozen=True)
 class ExtrasTiming:
-    """Seconds spent per group for one keyframe."""
+    """Seconds spent per group for one keyframe (wall clock, or CPU time of the process)."""
 
     mask_lidar: float = 0.0
     mask_camera: float = 0.0
@@ -136,7 +136,8 @@ class KeyframeExtras:
         flags: every flag of :data:`EXTRA_FLAGS` -> present.
         reasons: flag -> why it is False (every False flag has one).
         problems: bad input met on the way (each names the file and the sample).
-        timing: seconds per group.
+        timing: wall-clock seconds per group.
+        cpu_timing: CPU seconds of the process per group (``time.process_time``).
     """
 
     label_arrays: dict = field(default_factory=dict)
@@ -145,6 +146,7 @@ class KeyframeExtras:
     reasons: dict = field(default_factory=dict)
     problems: tuple = ()
     timing: ExtrasTiming = field(default_factory=ExtrasTiming)
+    cpu_timing: ExtrasTiming = field(default_factory=ExtrasTiming)
 
 
 def extras_config(occ) -> ExtrasConfig:
@@ -262,16 +264,18 @@ class SceneExtras:
                   "agents": self._add_agents, "map": self._add_map,
                   "camera_depth": self._add_camera_depth}  # in ExtrasTiming's names
         times: dict = {}
+        cpu: dict = {}
         for name, add in groups.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             add(index, out)
             times[name] = time.perf_counter() - t
+            cpu[name] = time.process_time() - c
         missing = [f for f in EXTRA_FLAGS if f not in out.flags]
         if missing:  # every flag must be decided, with a reason when False
             token = self.keyframes[index].token
             raise RuntimeError(f"extra supervision flags not set for sample {token}: {missing}")
         return KeyframeExtras(out.label_arrays, out.files, out.flags, out.reasons, tuple(out.problems),
-                              ExtrasTiming(**times))
+                              ExtrasTiming(**times), ExtrasTiming(**cpu))
 
     def _is_last(self, index: int) -> bool:
         """Whether keyframe ``index`` is the last of the scene (it has no future)."""

@@ -170,7 +170,7 @@ class SampleResult:
 
 @dataclass(frozen=True)
 class SceneTiming:
-    """Seconds spent per stage of one scene (wall clock, in the worker).
+    """Seconds spent per stage of one scene (wall clock and CPU time of the worker process).
 
     Attributes:
         aggregate: reading scans and splitting static / objects.
@@ -179,6 +179,10 @@ class SceneTiming:
         extras: the extra label groups.
         write: writing files.
         total: the whole task.
+        cpu: stage name -> CPU seconds of the worker process in that stage (``time.process_time``;
+            on a shared machine the steadier number).
+        groups: extra label group (:class:`labels.extras.ExtrasTiming`'s names) -> ``[wall, cpu]``
+            seconds summed over the scene's keyframes (part of ``extras``).
     """
 
     aggregate: float = 0.0
@@ -187,13 +191,22 @@ class SceneTiming:
     extras: float = 0.0
     write: float = 0.0
     total: float = 0.0
+    cpu: dict = field(default_factory=dict)
+    groups: dict = field(default_factory=dict)
+
+    STAGES = ("aggregate", "surface", "label", "extras", "write", "total")
 
     def to_dict(self) -> dict:
-        return {k: round(getattr(self, k), 3) for k in ("aggregate", "surface", "label", "extras", "write", "total")}
+        d = {k: round(getattr(self, k), 3) for k in self.STAGES}
+        d["cpu"] = {k: round(float(v), 3) for k, v in self.cpu.items()}
+        d["groups"] = {k: [round(float(w), 4), round(float(c), 4)] for k, (w, c) in self.groups.items()}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> SceneTiming:
-        return cls(**{k: float(v) for k, v in d.items()})
+        return cls(**{k: float(d[k]) for k in cls.STAGES if k in d},
+                   cpu={k: float(v) for k, v in d.get("cpu", {}).items()},
+                   groups={k: [float(w), float(c)] for k, (w, c) in d.get("groups", {}).items()})
 
 
 @dataclass(frozen=True)
@@ -341,6 +354,8 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
         with clock.stage("extras"):
             extras = (scene_extras.keyframe(lab.keyframe.index) if scene_extras is not None
                       else _extras_not_built())
+        if scene_extras is not None:
+            clock.add_groups(extras)
         problems.extend(extras.problems)
         with clock.stage("write"):
             flags, reasons = _sample_flags(lab, extras, agg.has_lidarseg)
@@ -356,37 +371,49 @@ def _run(task: SceneTask, key: str, scene_dir: Path, t_start: float,
 
 
 class _StageClock:
-    """Wall-clock seconds per stage of one scene, summed over every timed block of a stage."""
+    """Wall-clock and CPU seconds per stage of one scene, summed over every timed block of a stage,
+    and the extra label groups' own seconds (from each keyframe's :class:`labels.extras.KeyframeExtras`)."""
 
     STAGES = ("aggregate", "surface", "label", "extras", "write")
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(self.STAGES, 0.0)
+        self.cpu = dict.fromkeys(self.STAGES, 0.0)
+        self.groups: dict[str, list[float]] = {}
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
         """Add the time spent in the ``with`` block to stage ``name``."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.seconds[name] += time.perf_counter() - t0
+            self.cpu[name] += time.process_time() - c0
 
     def timed(self, items: Iterable, name: str) -> Iterator:
         """Yield from ``items``, adding the time each item takes to produce to stage ``name`` (neither
         the consumer's work between items nor the final, exhausted step is counted)."""
         it = iter(items)
         while True:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             item = next(it, _END)
             if item is _END:
                 return
             self.seconds[name] += time.perf_counter() - t0
+            self.cpu[name] += time.process_time() - c0
             yield item
+
+    def add_groups(self, extras: KeyframeExtras) -> None:
+        """Add one keyframe's per-group seconds (wall and CPU) of the extra label groups."""
+        for name, wall in extras.timing.to_dict().items():
+            acc = self.groups.setdefault(name, [0.0, 0.0])
+            acc[0] += wall
+            acc[1] += getattr(extras.cpu_timing, name)
 
     def timing(self, total: float) -> SceneTiming:
         """The stages so far, with ``total`` seconds for the whole task."""
-        return SceneTiming(**self.seconds, total=total)
+        return SceneTiming(**self.seconds, total=total, cpu=dict(self.cpu), groups=dict(self.groups))
 
 
 _END = object()  # marks an exhausted iterator in _StageClock.timed

@@ -37,7 +37,16 @@ def test_build_occ_writes_the_extra_groups_with_flags_and_reasons(realdata_dir, 
         assert not flags[flag] and reasons[flag]
     assert "no map expansion" in reasons["map"]
     assert manifest["summary"]["flag_counts"]["mask_camera"] == 1
-    assert manifest["scenes"][0]["timing"]["extras"] > 0
+    timing = manifest["scenes"][0]["timing"]
+    assert timing["extras"] > 0
+    # each group's own seconds (wall, CPU) are recorded, and they are part of the extras stage
+    assert set(timing["groups"]) == {"mask_lidar", "mask_camera", "flow", "future", "trajectory", "agents", "map",
+                                     "camera_depth"}
+    assert timing["groups"]["mask_camera"][0] > 0 and timing["groups"]["mask_camera"][1] > 0
+    assert sum(w for w, _ in timing["groups"].values()) <= timing["extras"] + 1e-3
+    assert timing["cpu"]["surface"] > 0 and set(timing["cpu"]) == {"aggregate", "surface", "label", "extras", "write"}
+    from labels.scene_task import SceneTiming
+    assert SceneTiming.from_dict(timing).to_dict() == timing
 
 
 def _keyframe_copy(realdata_dir, tmp_path, name: str):
