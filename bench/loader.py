@@ -7,7 +7,11 @@ For 1 and 2 DataLoader workers, in the same run and on the same shards:
 - ``pipeline``: ``build_loader`` end to end (resampled shards, shuffle buffer, ``decode_sample``
   with CRC checks, JPEG decode, resize / crop / flip, label arrays, packing into a PackedBatch,
   transfer from the worker), batch size 1, as the trainer receives it before ``.to(device)``;
-- ``overhead``: ``1 - pipeline / decode`` samples/s (the goal is under 15 %);
+- ``decode_resize``: the same decoding followed by the model input's resize and crop of every image
+  (``apply_image_aug`` with the evaluation transform: what any reader of these JPEGs must do);
+- ``overhead``: ``1 - pipeline / decode`` samples/s and ``overhead_vs_decode_resize``: ``1 -
+  pipeline / decode_resize`` (the goals: under 15 % against pure decoding at paper resolution, and
+  against decode + resize at tiny resolution, where the resize is a large part of the floor);
 - ``pipeline_with_cpu_expansion``: the same plus ``PackedBatch.to("cpu")`` in the training process
   (what CPU training pays; on a GPU the expansion runs on the device);
 - ``transfer_only``: a DataLoader moving tensors of a packed sample's size from its workers with no
@@ -111,21 +115,27 @@ def _jpegs(shard_dir: Path) -> list[list[bytes]]:
 def _decode_worker(args) -> int:
     import cv2
 
-    samples, reduce, seconds = args
+    from model.data.augment import apply_image_aug, centre_image_aug
+
+    samples, reduce, seconds, out_size = args
     flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
     n, end = 0, time.perf_counter() + seconds
     while time.perf_counter() < end:
         for jpeg in samples[n % len(samples)]:
-            cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), flag), cv2.COLOR_BGR2RGB)
+            image = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), flag), cv2.COLOR_BGR2RGB)
+            if out_size is not None:
+                apply_image_aug(image, centre_image_aug((image.shape[1], image.shape[0]), out_size))
         n += 1
     return n
 
 
-def _decode_rate(samples: list[list[bytes]], reduce: int, workers: int, seconds: float) -> float:
-    """Samples/s of pure JPEG decoding in ``workers`` processes."""
+def _decode_rate(samples: list[list[bytes]], reduce: int, workers: int, seconds: float,
+                 out_size: tuple[int, int] | None = None) -> float:
+    """Samples/s of pure JPEG decoding in ``workers`` processes; with ``out_size`` (``(width, height)``
+    pixels) each decoded image is also resized and cropped to the model input."""
     with mp.get_context("fork").Pool(workers) as pool:
-        counts = pool.map(_decode_worker, [(samples, reduce, seconds)] * workers)
+        counts = pool.map(_decode_worker, [(samples, reduce, seconds, out_size)] * workers)
     return sum(counts) / seconds
 
 
@@ -219,13 +229,17 @@ def main() -> None:
         for w in args.workers:
             pipe = _pipeline_rate(urls, size, w, args.batches, expand=False)
             http = _pipeline_rate(http_urls, size, w, args.batches, expand=False)  # right after: same load
-            dec = _decode_rate(jpegs, reduce, w, seconds=max(args.batches / max(pipe, 1e-9), 3.0))
+            seconds = max(args.batches / max(pipe, 1e-9), 3.0)
+            dec = _decode_rate(jpegs, reduce, w, seconds)
+            dec_resize = _decode_rate(jpegs, reduce, w, seconds, out_size=(size[1], size[0]))
             cpu_batch = _pipeline_rate(urls, size, w, args.batches, expand=True)
             dec_w = -(-1600 // reduce)
             transfer = _transfer_rate((6, -(-900 // reduce), dec_w, 3), w, 4 * args.batches)
             results.append({"model_input": f"{size[0]}x{size[1]}", "preset": name, "jpeg_reduce": reduce,
                             "workers": w, "decode_samples_per_s": round(dec, 2),
+                            "decode_resize_samples_per_s": round(dec_resize, 2),
                             "pipeline_samples_per_s": round(pipe, 2), "overhead": round(1 - pipe / dec, 3),
+                            "overhead_vs_decode_resize": round(1 - pipe / dec_resize, 3),
                             "pipeline_with_cpu_expansion_samples_per_s": round(cpu_batch, 2),
                             "transfer_only_samples_per_s": round(transfer, 2),
                             "pipeline_http_samples_per_s": round(http, 2), "http_vs_local": round(http / pipe, 3)})
