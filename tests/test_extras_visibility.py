@@ -132,6 +132,20 @@ def test_a_wall_hides_what_is_behind_it():
     assert mask2[tuple(aside[0])] == 1
 
 
+def test_camera_mask_does_not_depend_on_how_rays_are_chunked():
+    # A wall ahead, a pole before it, and nothing within the first band: some bands stop no ray,
+    # others stop many; the mask is a union over rays, so any chunking must give the same voxels.
+    grid = GridSpec((-20.0, -20.0, -2.0), (20.0, 20.0, 6.0), (0.5, 0.5, 0.5))
+    occ = np.zeros(grid.shape, bool)
+    occ[grid.points_to_index(np.array([[12.2, 0.0, 0.0]]))[0, 0]] = True
+    pole = grid.points_to_index(np.array([[8.2, 1.2, 0.0]]))[0]
+    occ[pole[0], pole[1], :] = True
+    views = [_front_camera(), _front_camera(yaw=np.pi / 2)]
+    masks = [camera_visibility(occ, views, grid, VisibilityConfig(ray_chunk=c)) for c in (16_000, 60_000, 997)]
+    assert masks[0].sum() > 1000 and masks[0][pole[0], pole[1]].any()
+    assert all(np.array_equal(masks[0], m) for m in masks[1:])
+
+
 def _outside_frustum(view: CameraView, grid: GridSpec) -> np.ndarray:
     """Voxels entirely outside the camera's viewing pyramid (all 8 corners beyond one side plane)."""
     k_inv = np.linalg.inv(view.intrinsic)
