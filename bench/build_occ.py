@@ -17,8 +17,10 @@ aggregation spread over all its keyframes plus its per-keyframe work; for the fa
 extrapolates the built keyframes to the whole scene), ``wall_seconds``, ``keyframes``,
 ``keyframes_per_second`` (throughput of the run), ``peak_rss_mib`` (largest peak resident memory
 of a worker process; with one worker the run's own process), per-stage seconds, and the machine.
-``cpu_seconds_per_keyframe`` is the CPU time of the run (all its processes) per built keyframe (for
-the faithful mode it includes the whole scenes' aggregation), and ``load_average_before`` the
+``cpu_seconds_per_keyframe`` is the CPU time of the run (all its child processes) per built keyframe
+(for the faithful mode it includes the whole scenes' aggregation; Ray's workers are not children of
+the run, so there it counts only the driver), ``task_cpu_seconds_per_keyframe`` the CPU seconds the
+scene tasks recorded inside themselves, for every executor, and ``load_average_before`` the
 machine's 1-minute load when the measurement started: on a shared machine, read both.
 The other label groups (masks, flow, future, trajectories, agents, map, camera depth) are built
 too unless ``--no-extras``. After each measurement's row come its **group rows** (``"row": "group"``),
@@ -32,6 +34,12 @@ measured on the real fixtures (``shared/realdata``, when present), each built th
 process with one worker, default mode: ``real_keyframe`` (one keyframe, six 1600x900 cameras, one
 scan) and ``real_sequence`` (11 keyframes with their sweeps and lidarseg, no cameras); ``--no-real``
 leaves them out.
+
+``--executors process,ray`` repeats the synthetic default-mode measurements on Ray (a local Ray
+instance with ``--workers`` CPUs, started inside the measurement, as ``build-occ --executor ray``
+does). Every row has ``overhead_per_task_s``: the run's wall seconds times its workers, less the
+seconds its scene tasks spent inside themselves, per task: start-up, scheduling, idle workers and
+the hand-back of results (with one worker, the devkit's loading and the manifest).
 
 Run: ``.venv/bin/python bench/build_occ.py [--workers 1,2] [--faithful-keyframes 1] [--data DIR]``.
 """
@@ -86,7 +94,8 @@ def _child(args: argparse.Namespace) -> None:
 
     t, c = time.perf_counter(), cpu()
     load = os.getloadavg()[0]
-    options = BuildOptions(workers=args.workers, keyframe_limit=args.keyframe_limit, extras=args.extras)
+    options = BuildOptions(workers=args.workers, keyframe_limit=args.keyframe_limit, extras=args.extras,
+                           executor=args.executor)
     summary = build_occ(OccConfig(mode=args.mode), args.data, args.version, args.out, options, progress=False)
     wall, cpu_s = time.perf_counter() - t, cpu() - c
 
@@ -99,15 +108,16 @@ def _child(args: argparse.Namespace) -> None:
 
 
 def _measure(mode: str, workers: int, data: Path, work: Path, keyframe_limit: int | None, extras: bool,
-             keyframes_per_scene: int | None, source: str = "synthetic", version: str = "v1.0-synth") -> list[dict]:
+             keyframes_per_scene: int | None, source: str = "synthetic", version: str = "v1.0-synth",
+             executor: str = "process") -> list[dict]:
     """One build in a fresh process: its summary row, then one row per label group.
 
     ``keyframes_per_scene``: keyframes of each scene (to spread the aggregation over all of them when
     ``keyframe_limit`` builds fewer); None: every keyframe is built."""
-    out = work / f"{source}-{mode}-w{workers}"
+    out = work / f"{source}-{mode}-{executor}-w{workers}"
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, __file__, "--child", "--mode", mode, "--workers", str(workers), "--data", str(data),
-           "--out", str(out), "--version", version] + (["--keyframe-limit", str(keyframe_limit)] if keyframe_limit else []) + \
+           "--out", str(out), "--version", version, "--executor", executor] + (["--keyframe-limit", str(keyframe_limit)] if keyframe_limit else []) + \
         ([] if extras else ["--no-extras"])
     run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     if run.returncode != 0:
@@ -134,12 +144,16 @@ def _measure(mode: str, workers: int, data: Path, work: Path, keyframe_limit: in
             wall[k] = wall.get(k, 0.0) + w
             cpu[k] = cpu.get(k, 0.0) + c
     rss = max([s["peak_rss_mib"] for s in raw["scenes"]] + ([raw["self_rss_mib"]] if workers == 1 else []))
-    head = {"source": source, "mode": mode, "workers": workers}
+    head = {"source": source, "mode": mode, "workers": workers, "executor": executor}
+    in_tasks = sum(s["timing"]["total"] for s in raw["scenes"])
     summary = {**head, "seconds_per_keyframe": round(worker_seconds / built, 3),
                "wall_seconds": round(raw["wall"], 2), "keyframes": built,
                "keyframes_per_second": round(built / raw["wall"], 3), "peak_rss_mib": round(rss, 1),
-               "cpu_seconds_per_keyframe": round(raw["cpu"] / built, 3), "load_average_before": round(raw["load_before"], 2),
+               "cpu_seconds_per_keyframe": round(raw["cpu"] / built, 3),
+               "task_cpu_seconds_per_keyframe": round(sum(cpu.values()) / built, 3),
+               "load_average_before": round(raw["load_before"], 2),
                "scenes": len(raw["scenes"]), "keyframes_per_scene": keyframes_per_scene,
+               "overhead_per_task_s": round((raw["wall"] * workers - in_tasks) / max(len(raw["scenes"]), 1), 2),
                "keyframe_limit": keyframe_limit, "extras": extras,
                "stage_seconds": {k: round(v, 2) for k, v in stages.items()},
                "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
@@ -176,12 +190,14 @@ def main() -> None:
     p.add_argument("--modes", default="default,faithful")
     p.add_argument("--no-extras", dest="extras", action="store_false", help="occupancy only")
     p.add_argument("--no-real", dest="real", action="store_false", help="skip the real fixtures")
+    p.add_argument("--executors", default="process", help="comma-separated: process, ray (default-mode synthetic runs)")
     # internal: one measurement in a child process
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--mode", default="default", help=argparse.SUPPRESS)
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--keyframe-limit", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--version", default="v1.0-synth", help=argparse.SUPPRESS)
+    p.add_argument("--executor", default="process", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         args.workers = int(args.workers)
@@ -198,8 +214,11 @@ def main() -> None:
             if args.faithful_keyframes <= 0:
                 continue
             limit = args.faithful_keyframes
-        for w in (int(v) for v in args.workers.split(",")):
-            _emit(_measure(mode, w, data, args.work, limit, args.extras, NUSCENES_SIZED.samples))
+        executors = args.executors.split(",") if mode == "default" else ["process"]
+        for executor in executors:
+            for w in (int(v) for v in args.workers.split(",")):
+                _emit(_measure(mode, w, data, args.work, limit, args.extras, NUSCENES_SIZED.samples,
+                               executor=executor))
     if args.real and "default" in args.modes.split(","):
         for source, folder in REAL_FIXTURES.items():
             if (REALDATA / folder).is_dir():
