@@ -71,7 +71,7 @@ def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, gr
     lo, vs = np.asarray(grid.range_min), np.asarray(grid.voxel_size)
     axes = [(lo[a] + (np.arange(shape[a]) + 0.5) * vs[a]) for a in range(3)]
     r, t = source_from_target[:3, :3], source_from_target[:3, 3]
-    flat = np.zeros(shape, np.int64)
+    flat = np.zeros(shape, np.int32)
     ok = np.ones(shape, bool)
     stride = np.array([shape[1] * shape[2], shape[2], 1])
     for a in range(3):
@@ -79,13 +79,15 @@ def resample_semantics(semantics: np.ndarray, source_from_target: np.ndarray, gr
         # transforming every voxel centre (a third of the memory traffic).
         coord = ((r[a, 0] * axes[0])[:, None, None] + (r[a, 1] * axes[1])[None, :, None]
                  + (r[a, 2] * axes[2])[None, None, :] + (t[a] - lo[a]))
-        idx = np.floor(coord / vs[a]).astype(np.int64)
-        ok &= (idx >= 0) & (idx < shape[a])
-        flat += idx * stride[a]
+        coord /= vs[a]
+        np.floor(coord, out=coord)
+        # On the floored coordinate, 0 <= c < n is the index's range test; outside it the index is
+        # clipped only so that int32 holds it (those voxels are not read).
+        ok &= (coord >= 0) & (coord < shape[a])
+        np.clip(coord, -1, shape[a], out=coord)
+        flat += coord.astype(np.int32) * np.int32(stride[a])
     src = np.asarray(semantics).reshape(-1)
-    out = np.full(shape, OCC_NOISE, np.uint8)
-    out[ok] = src[flat[ok]]
-    out = out.reshape(-1)
+    out = np.where(ok, src[np.where(ok, flat, 0)], np.uint8(OCC_NOISE)).reshape(-1)
     occupied = np.flatnonzero(src != OCC_EMPTY)
     if len(occupied):
         q = grid.index_to_center(np.stack(np.unravel_index(occupied, shape), axis=1))
