@@ -27,7 +27,8 @@ too unless ``--no-extras``. After each measurement's row come its **group rows**
 one per label group, with its seconds per keyframe, wall and CPU: ``occupancy`` (with its stages
 ``aggregate``, ``surface``, ``label``; the scene's aggregation spread over all its keyframes),
 each extra group (``mask_lidar``, ``mask_camera``, ``flow``, ``future``, ``trajectory``,
-``agents``, ``map``, ``camera_depth``) and ``write``, so that a slowdown shows where it happens.
+``agents``, ``map``, ``camera_depth``), ``extras_scene`` (the extra groups' once-per-scene work:
+the aggregated LiDAR rays, the annotations) and ``write``, so that a slowdown shows where it happens.
 
 The synthetic scenes have no cameras (the occupancy does not read them), so the camera groups are
 measured on the real fixtures (``shared/realdata``, when present), each built the same way in its own
@@ -140,9 +141,14 @@ def _measure(mode: str, workers: int, data: Path, work: Path, keyframe_limit: in
             f = share if k == "aggregate" else 1.0
             wall[k] = wall.get(k, 0.0) + t[k] * f
             cpu[k] = cpu.get(k, 0.0) + t.get("cpu", {}).get(k, 0.0) * f
-        for k, (w, c) in t.get("groups", {}).items():
+        groups = t.get("groups", {})
+        for k, (w, c) in groups.items():
             wall[k] = wall.get(k, 0.0) + w
             cpu[k] = cpu.get(k, 0.0) + c
+        if groups:  # the extras stage outside the groups: the scene's aggregated LiDAR rays, annotations
+            wall["extras_scene"] = wall.get("extras_scene", 0.0) + t["extras"] - sum(w for w, _ in groups.values())
+            cpu["extras_scene"] = (cpu.get("extras_scene", 0.0) + t.get("cpu", {}).get("extras", 0.0)
+                                   - sum(c for _, c in groups.values()))
     rss = max([s["peak_rss_mib"] for s in raw["scenes"]] + ([raw["self_rss_mib"]] if workers == 1 else []))
     head = {"source": source, "mode": mode, "workers": workers, "executor": executor}
     in_tasks = sum(s["timing"]["total"] for s in raw["scenes"])
