@@ -210,7 +210,7 @@ def _check_exist(urls: Sequence[str], desc: str) -> None:
 def _first_schema_version(urls: Sequence[str]) -> int:
     import json
 
-    for raw in _tar_samples(iter([{"url": urls[0]}])):
+    for raw in tar_samples(iter([{"url": urls[0]}])):
         try:
             return int(json.loads(bytes(raw["meta.json"]))["schema_version"])
         except (KeyError, ValueError, TypeError):
@@ -260,11 +260,6 @@ def _seed(cfg: StreamConfig, *parts: int) -> int:
     return int(np.random.SeedSequence([cfg.seed, cfg.reseed, cfg.rank, *parts]).generate_state(1)[0])
 
 
-def _tar_samples(shard_dicts: Iterator[dict]) -> Iterator[dict]:
-    """Raw samples of the shards, local or remote (retried and read ahead: :mod:`shards.streaming`)."""
-    return tar_samples(shard_dicts)
-
-
 class ShardStream(IterableDataset):
     """The per-worker stream (see the module docstring); yields Batches (random) or TrainSamples (sequential)."""
 
@@ -293,7 +288,7 @@ class ShardStream(IterableDataset):
             while True:
                 yield {"url": shard_rng.choice(mine)}
 
-        stream: Iterator[dict] = _tar_samples(resampled())
+        stream: Iterator[dict] = tar_samples(resampled())
         if cfg.shuffle_buffer > 0:
             import webdataset as wds
 
@@ -330,7 +325,7 @@ class ShardStream(IterableDataset):
         for epoch in count():
             order = list(mine)
             random.Random(_seed(cfg, slot, 4, epoch)).shuffle(order)
-            for raw in _tar_samples(iter([{"url": u} for u in order])):
+            for raw in tar_samples(iter([{"url": u} for u in order])):
                 if index >= cfg.skip_batches:
                     rng = np.random.default_rng(_seed(cfg, slot, 5, index))
                     yield self._pack([decode_sample(raw, cfg.grid, cfg.check_crc)], [rng], sequential=True)
