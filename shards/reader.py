@@ -313,15 +313,21 @@ def shard_urls(source: Union[str, Path, Sequence[Union[str, Path]]], split: Opti
     Raises:
         DataError: a manifest that is missing, unreachable or malformed, or of an unknown schema version.
     """
+    return _urls_and_manifest(source, split)[0]
+
+
+def _urls_and_manifest(source: Union[str, Path, Sequence[Union[str, Path]]], split: Optional[str]
+                       ) -> tuple[list[str], Optional[ShardManifest]]:
+    """:func:`shard_urls` and the manifest they came from (None for URLs given directly), read once."""
     if isinstance(source, (list, tuple)):
-        return [str(s) for s in source]
+        return [str(s) for s in source], None
     text = str(source)
     if _is_shard(text):
-        return [text]
+        return [text], None
     location = manifest_location(text, MANIFEST_JSON)
     manifest = _manifest(location)
     splits = [manifest.split(split)] if split is not None else list(manifest.splits)
-    return [join(parent(location), sh.name) for s in splits for sh in s.shards]
+    return [join(parent(location), sh.name) for s in splits for sh in s.shards], manifest
 
 
 def _is_shard(text: str) -> bool:
@@ -355,10 +361,8 @@ def open_shards(source: Union[str, Path, Sequence[Union[str, Path]]], split: Opt
     """
     import webdataset as wds
 
-    urls = shard_urls(source, split)
-    grid = None
-    if not isinstance(source, (list, tuple)) and not _is_shard(str(source)):
-        grid = _manifest(manifest_location(source, MANIFEST_JSON)).grid
+    urls, manifest = _urls_and_manifest(source, split)
+    grid = manifest.grid if manifest is not None else None
     stages = [wds.SimpleShardList(urls), tar_samples,
               lambda it: decode_samples(it, grid, check_crc), check_shards_complete]
     if reduce is not None:

@@ -180,7 +180,6 @@ def fsspec_filesystem(url: str):
 def _http_request(url: str, headers: dict[str, str], method: str = "GET") -> urllib.request.Request:
     parts = urllib.parse.urlsplit(url)
     clean = urllib.parse.urlunsplit((parts.scheme, parts.netloc.rsplit("@", 1)[-1], parts.path, parts.query, ""))
-    auth = None
     if parts.username is not None:
         auth = (urllib.parse.unquote(parts.username), urllib.parse.unquote(parts.password or ""))
     else:
@@ -320,9 +319,7 @@ def retrying(location: Location, attempt: Callable[[], T], policy: Optional[Retr
         except DataError:
             raise
         except Exception as exc:  # the transport's own types: classified just below
-            if not is_transient(exc) or not is_url(location):
-                raise fail_read(location, exc, tries) from exc
-            if tries == policy.attempts:
+            if not is_transient(exc) or not is_url(location) or tries == policy.attempts:
                 raise fail_read(location, exc, tries) from exc
             sleep(policy.delay(tries))
     raise AssertionError("unreachable")  # the loop returns or raises

@@ -143,7 +143,7 @@ def _shard_samples(url: str, policy: RetryPolicy, opened: Optional[io.BufferedIO
             raise
         except Exception as exc:  # the transport's and tarfile's own types: classified here
             failures += 1
-            if not (is_url(url) and _transient(exc) and failures < policy.attempts):
+            if not (is_url(url) and is_transient(exc) and failures < policy.attempts):
                 if is_url(url) and not isinstance(exc, tarfile.TarError):
                     raise fail_read(url, exc, failures) from exc  # missing, refused, or out of tries
                 raise DataError(f"shard cannot be read ({type(exc).__name__}: {exc})", redact(url),
@@ -153,10 +153,6 @@ def _shard_samples(url: str, policy: RetryPolicy, opened: Optional[io.BufferedIO
             if stream is not None:
                 stream.close()
             stream = None
-
-
-def _transient(exc: BaseException) -> bool:
-    return is_transient(exc) and not isinstance(exc, tarfile.TarError)
 
 
 def tar_samples(shards: Iterable[dict], policy: Optional[RetryPolicy] = None,
@@ -193,4 +189,4 @@ def _read_ahead(shard: Optional[dict], policy: RetryPolicy) -> Optional[io.Buffe
     """A stream that starts reading ``shard`` now, when it is remote (None otherwise)."""
     if shard is None or not is_url(shard["url"]):
         return None
-    return io.BufferedReader(ReadAhead(str(shard["url"]), policy.timeout_s), _CHUNK)
+    return _open(str(shard["url"]), policy, True)

@@ -181,6 +181,7 @@ def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = 
         splits = [man.split(split)] if split else list(man.splits)
         urls = tuple(join(parent(found), sh.name) for sp in splits for sh in sp.shards)
         version, grid, desc = man.schema_version, man.grid, redact(manifest)
+        _check_exist(urls, desc)
     else:
         urls = tuple(wds.shardlists.expand_urls(shards))
         desc = redact(shards)
@@ -190,7 +191,6 @@ def resolve_data_source(shards: Optional[str] = None, manifest: Optional[str] = 
         man = ShardManifest.load(found) if found else None
         version = man.schema_version if man is not None else _first_schema_version(urls)
         grid = man.grid if man is not None else None
-    _check_exist(urls, desc)
     if version not in SUPPORTED_SCHEMA_VERSIONS:
         raise DataError(f"shards have schema version {version}, this code reads {SUPPORTED_SCHEMA_VERSIONS}",
                         desc, kind="unknown_schema")
