@@ -24,7 +24,7 @@ def check(
 ) -> None:
     """Report every missing part of a dataroot with its consequence, before any long job."""
     from datatools.check import check_dataroot
-    from labels.build import default_workers
+    from datatools.workers import default_workers
 
     report = check_dataroot(dataroot, version, workers=workers or default_workers(), progress=progress)
     typer.echo(report.describe())

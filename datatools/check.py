@@ -24,14 +24,11 @@ from tqdm import tqdm
 
 from datatools.errors import DataError
 from datatools.measured_costs import MEASURED, MeasuredCosts
-from datatools.records import CAMERA_CHANNELS
+from datatools.records import CAMERA_CHANNELS, REQUIRED_TABLES
 from datatools.splits import SplitPair, custom_split_names, version_split_pair
 
-__all__ = ["Finding", "SplitCount", "Estimate", "CheckReport", "check_dataroot", "REQUIRED_TABLES"]
+__all__ = ["Finding", "SplitCount", "Estimate", "CheckReport", "check_dataroot"]
 
-REQUIRED_TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
-                   "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
-"""The 13 tables the devkit loads (each may be ``[]``)."""
 
 _SHOWN = 10  # files listed per finding; the rest are counted
 

@@ -29,7 +29,15 @@ from datatools.classes import category_to_detection, category_to_occ
 from datatools.errors import DataError
 from datatools.geometry import quaternion_to_yaw, transform_from_pose, transform_points
 from datatools.lidarseg_files import devkit_view, lidarseg_file_report
-from datatools.records import CAMERA_CHANNELS, Annotations, CameraRecord, Keyframe, LidarSweep, SceneRecord
+from datatools.records import (
+    CAMERA_CHANNELS,
+    REQUIRED_TABLES,
+    Annotations,
+    CameraRecord,
+    Keyframe,
+    LidarSweep,
+    SceneRecord,
+)
 
 __all__ = ["NuScenesSource", "load_points_file", "load_lidarseg_file", "Frame"]
 
@@ -37,8 +45,6 @@ Frame = Union[str, np.ndarray]
 """A target frame: ``"lidar"`` (the scan's sensor), ``"ego"`` (the ego at the scan's timestamp),
 ``"global"``, or a ``(4, 4)`` ``target_from_global`` matrix (e.g. a keyframe's ``ego_from_global``)."""
 
-_REQUIRED_TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
-                    "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
 _POINT_DIMS = 5  # x, y, z, intensity, ring (float32 each): the nuScenes .pcd.bin layout
 
 
@@ -108,7 +114,7 @@ class NuScenesSource:
             found = sorted(p.name for p in self.dataroot.iterdir() if p.is_dir() and p.name.startswith("v"))
             raise DataError(f"version folder {version!r} not found in the dataroot (found: {found or 'none'})",
                             table_root, kind="missing_version")
-        for table in _REQUIRED_TABLES:
+        for table in REQUIRED_TABLES:
             if not (table_root / f"{table}.json").is_file():
                 raise DataError(f"nuScenes table {table}.json is missing", table_root / f"{table}.json",
                                 kind="missing_table")

@@ -15,12 +15,16 @@ import numpy as np
 from datatools.boxes import Boxes3D
 from datatools.geometry import invert_transform
 
-__all__ = ["CAMERA_CHANNELS", "CameraRecord", "LidarSweep", "Keyframe", "SceneRecord", "Annotations"]
+__all__ = ["CAMERA_CHANNELS", "REQUIRED_TABLES", "CameraRecord", "LidarSweep", "Keyframe", "SceneRecord", "Annotations"]
 
 CAMERA_CHANNELS: tuple[str, ...] = (
     "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT",
 )
 """The six nuScenes cameras, in the devkit's clockwise order starting at the front."""
+
+REQUIRED_TABLES: tuple[str, ...] = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
+                                    "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+"""The 13 tables of a version folder the devkit loads (each may be ``[]``)."""
 
 
 @dataclass(frozen=True)

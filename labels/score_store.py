@@ -12,6 +12,7 @@ from tqdm import tqdm
 from datatools.errors import DataError
 from datatools.grid import GridSpec
 from datatools.label_groups import Occupancy
+from labels.manifest import MANIFEST_NAME
 from labels.quality import QualityCounts, QualityScore, count_labels
 
 __all__ = ["StoreScore", "score_store"]
@@ -88,7 +89,7 @@ def _grid_of(path: Path) -> GridSpec | None:
 
 
 def _check_same_grid(labels: Path, truth: Path) -> None:
-    built, true = _grid_of(labels / "manifest.json"), _grid_of(truth / "world.json")
+    built, true = _grid_of(labels / MANIFEST_NAME), _grid_of(truth / "world.json")
     if built is not None and true is not None and built != true:
         raise DataError(f"the truth is on the grid {true.point_cloud_range} m at {true.voxel_size} m, the labels on "
                         f"{built.point_cloud_range} m at {built.voxel_size} m: generate the truth on the label grid "
