@@ -133,7 +133,13 @@ class NuScenesSource:
             raise DataError(f"a nuScenes table is not valid JSON: {exc}", table_root, kind="bad_table") from None
         except AssertionError as exc:
             raise DataError(f"the devkit refused the dataroot: {exc}", table_root, kind="bad_table") from None
-        records = json.loads((table_root / "lidarseg.json").read_text()) if self.lidarseg_files.has_table else []
+        # The devkit has the records parsed already, unless it read a view that leaves some out.
+        if not self.lidarseg_files.has_table:
+            records = []
+        elif self.lidarseg_files.devkit_refuses:
+            records = json.loads((table_root / "lidarseg.json").read_text())
+        else:
+            records = self.nusc.lidarseg
         self._lidarseg_by_sd = {rec["sample_data_token"]: rec for rec in records}
         self._maps: dict = {}
 
